@@ -1,0 +1,77 @@
+"""The agent's numeric core: ``step(params, state, u_m) -> (state, output)``. Pure, no I/O."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent import adaptive
+from agent.plant import plant_step
+from cmda.models import Features, Model
+from cmda.scenario import Box
+
+
+@dataclass(frozen=True)
+class AgentParams:
+    model: Model
+    features: Features
+    W: np.ndarray          # ground truth, plant only
+    U: Box
+    Gamma: np.ndarray
+    epsilon: float
+    dt: float
+    adapt: bool = True
+
+    @property
+    def Gamma_inv(self) -> np.ndarray:
+        return np.linalg.inv(self.Gamma)
+
+
+@dataclass(frozen=True)
+class AgentState:
+    step: int
+    x: np.ndarray
+    K: np.ndarray
+
+    @property
+    def t(self) -> float:
+        return self.step  # step index; sim time is step * dt
+
+
+@dataclass(frozen=True)
+class StepOutput:
+    phi: np.ndarray
+    u_a: np.ndarray      # adaptive component K_t phi(x_t) (0 in baseline)
+    u_m: np.ndarray      # MPC component applied
+    u: np.ndarray        # total applied input, saturated to U
+    saturated: bool
+    x_next: np.ndarray
+    K_next: np.ndarray
+
+
+def initial_state(x0: np.ndarray, m: int, q: int) -> AgentState:
+    return AgentState(0, np.asarray(x0, float).copy(), np.zeros((m, q)))
+
+
+def adaptive_component(p: AgentParams, s: AgentState) -> tuple[np.ndarray, np.ndarray]:
+    phi = p.features(s.x, s.step * p.dt)
+    if not p.adapt:
+        return phi, np.zeros(p.model.m)
+    return phi, s.K @ phi
+
+
+def step(p: AgentParams, s: AgentState, u_m: np.ndarray, apply_adaptive: bool = True) -> tuple[AgentState, StepOutput]:
+    """Apply ``u = sat_U(u^m + u^a)``, integrate the true plant, update ``K``."""
+    t = s.step * p.dt
+    phi, u_a = adaptive_component(p, s)
+    u_raw = u_m + (u_a if apply_adaptive else 0.0)
+    u = p.U.clip(u_raw)
+    saturated = bool(np.any(np.abs(u - u_raw) > 1e-12))
+    x_next = plant_step(p.model, p.features, p.W, s.x, u, t)
+    K_next = s.K
+    if p.adapt:
+        g = p.model.input_jacobian(s.x, u)
+        u_tilde = adaptive.innovation(s.K @ phi, g, x_next, p.model.step(s.x, u))
+        K_next = adaptive.weight_update(s.K, phi, u_tilde, p.Gamma, p.epsilon)
+    return AgentState(s.step + 1, x_next, K_next), StepOutput(phi, u_a, np.asarray(u_m, float), u, saturated, x_next, K_next)

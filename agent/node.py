@@ -1,0 +1,303 @@
+"""The agent node: wires the agent's numeric core to a transport.
+
+Per step ``t``: publish the observation (``x_t``, ``u^a_t``, what was applied at ``t-1``),
+wait for the command for ``t`` (lockstep: until it comes; realtime: until the deadline),
+choose ``u^m`` (fresh command, buffered plan, or fallback), apply ``sat_U(u^m + u^a)`` to the
+true plant, update ``K``, publish telemetry. The same class runs in-process (driven by
+:meth:`cmda.transport.InprocBus.pump`) and in its own process (driven by :meth:`run`).
+"""
+
+from __future__ import annotations
+
+import queue
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agent import adaptive
+from agent import buffer as buf
+from agent.core import AgentParams, AgentState, StepOutput, initial_state, step
+from cmda import codec, keys
+from cmda.messages import AgentInfo, AgentTelemetry, Command, Event, Observation
+from cmda.node import NodeBase, percentiles, save_record
+from cmda.scenario import Scenario
+from cmda.transport import InprocTransport, Transport
+
+
+class AgentNode(NodeBase):
+    def __init__(self, scn: Scenario, agent_id: str, transport: Transport, run_id: str, *, adapt: bool = True,
+                 steps: int | None = None, clock: str = "lockstep", time_scale: float = 1.0,
+                 uplink: Any = None, downlink: Any = None):
+        super().__init__(run_id, agent_id)
+        self.scn, self.tr = scn, transport
+        spec = scn.agent(agent_id)
+        self.spec = spec
+        rt = scn.cfg.runtime
+        self.fallback, self.use_buffer = rt.fallback, rt.plan_buffer
+        self.params = AgentParams(spec.model, spec.features, spec.W, spec.U, scn.Gamma, scn.cfg.adaptation.epsilon,
+                                  scn.dt, adapt)
+        self.steps = steps if steps is not None else scn.cfg.steps
+        self.clock, self.time_scale = clock, time_scale
+        self.state: AgentState = initial_state(spec.x0, spec.model.m, spec.features.q)
+        self.plan: buf.Plan | None = None
+        self.last_u_m = np.zeros(spec.model.m)
+        self.last_sel: buf.Selection | None = None
+        self.last_cmd: Command | None = None
+        self.done = False
+        self.coordinator_lost = False
+        self.deadline_misses = 0
+        self.commands_missed = 0
+        self.plan_steps = 0
+        self.fallback_steps = 0
+        self.saturated_steps = 0
+        self.sent_at: dict[int, float] = {}
+        self.rtt_ms: list[float] = []
+        self.uplink, self.downlink = uplink, downlink  # netem links (None: transparent)
+        self.Gi = self.params.Gamma_inv
+        self.rec: dict[str, list[Any]] = {k: [] for k in
+                                          ("x", "u_mpc", "u_adapt", "u", "K", "V_a", "source", "saturated",
+                                           "x_ref", "u_ref", "rtt_ms")}
+        self._k_cmd = keys.cmd(run_id, agent_id)
+        self._k_obs = keys.obs(run_id, agent_id)
+        self._k_tel = keys.telemetry(run_id, "agent", agent_id)
+        self._k_info = keys.telemetry(run_id, "agent_info", agent_id)
+        self._k_event = keys.telemetry(run_id, "event", agent_id)
+        self.direct = isinstance(transport, InprocTransport)
+        transport.subscribe(self._k_cmd, self._on_bytes)
+        transport.watch_liveliness(keys.all_alive(run_id, "coordinator"), self._on_coordinator)
+        self._coordinator_seen = False
+
+    # ----------------------------------------------------------------- transport callbacks
+
+    def _on_bytes(self, key: str, payload: bytes) -> None:
+        if self.direct:
+            self.handle(key, payload)
+        else:
+            self.enqueue(key, payload)
+
+    def _on_coordinator(self, key: str, alive: bool) -> None:
+        if alive:
+            self._coordinator_seen = True
+        elif not self.done:
+            self.inbox.put(("__coordinator_lost__", b""))
+
+    # ----------------------------------------------------------------- protocol
+
+    def start(self) -> None:
+        self.tr.declare_token(keys.alive(self.run_id, "agent", self.sender))
+        self.publish_info()
+        self._publish_obs()
+
+    def publish_info(self) -> None:
+        s = self.spec
+        info = AgentInfo(self.header(self.state.step), s.X.lo, s.X.hi, s.U.lo, s.U.hi, -s.W, self.scn.dt, self.steps)
+        self.tr.publish(self._k_info, codec.encode(info))
+
+    def event(self, level: str, text: str) -> None:
+        self.log(level, text)
+        self.tr.publish(self._k_event, codec.encode(Event(self.header(self.state.step), level, text)))
+
+    def _publish_obs(self, final: bool = False) -> None:
+        s = self.state
+        _, u_a = self._adaptive(s)
+        sel = self.last_sel
+        obs = Observation(self.header(s.step), s.x, u_a,
+                          sel.plan_id if sel else -1, sel.plan_index if sel else -1,
+                          self.last_u_m, sel.source if sel else -1, final)
+        self.sent_at[s.step] = time.perf_counter()
+        data = codec.encode(obs)
+        if self.uplink is not None:
+            self.uplink.send(data, s.step)
+        else:
+            self.tr.publish(self._k_obs, data)
+
+    def _adaptive(self, s: AgentState) -> tuple[np.ndarray, np.ndarray]:
+        from agent.core import adaptive_component
+
+        return adaptive_component(self.params, s)
+
+    def handle(self, key: str, payload: bytes) -> None:
+        """Lockstep handling of one incoming command (in-process and in-process-per-node)."""
+        cmd = self.decode(payload, Command)
+        if cmd is None or self.done:
+            return
+        self._store(cmd)
+        if cmd.start_step == self.state.step:
+            self._advance(received=True)
+
+    def _store(self, cmd: Command) -> None:
+        t_rx = time.perf_counter()
+        sent = self.sent_at.pop(cmd.start_step, None)
+        if sent is not None:
+            self.rtt_ms.append((t_rx - sent) * 1e3)
+        incoming = buf.Plan(cmd.plan_id, cmd.start_step, cmd.u_plan)
+        if buf.newer(self.plan, incoming):
+            self.plan = incoming
+            self.last_cmd = cmd
+
+    def _advance(self, *, received: bool) -> None:
+        """Apply one step with the best available ``u^m`` and publish what follows."""
+        t = self.state.step
+        sel = buf.select(self.plan, t, self.fallback, self.last_u_m, self.spec.model.m, self.use_buffer)
+        if not received:
+            self.commands_missed += 1
+        if sel.source == buf.PLAN:
+            self.plan_steps += 1
+        elif sel.source == buf.FALLBACK:
+            self.fallback_steps += 1
+        s0 = self.state
+        self.state, out = step(self.params, s0, sel.u_m, sel.apply_adaptive)
+        self.last_sel, self.last_u_m = sel, np.asarray(sel.u_m, float)
+        self._record(s0, out, sel)
+        if self.state.step >= self.steps:
+            self._finish()
+        elif self.clock != "realtime":
+            self._publish_obs()  # realtime: published at the next tick
+
+    def _record(self, s0: AgentState, out: StepOutput, sel: buf.Selection) -> None:
+        r = self.rec
+        r["x"].append(s0.x)
+        r["u_mpc"].append(out.u_m)
+        r["u_adapt"].append(out.u_a if sel.apply_adaptive else np.zeros_like(out.u_a))
+        r["u"].append(out.u)
+        r["K"].append(s0.K)
+        r["V_a"].append(adaptive.lyapunov(s0.K, self.spec.W, self.Gi))
+        r["source"].append(sel.source)
+        r["saturated"].append(out.saturated)
+        self.saturated_steps += int(out.saturated)
+        c = self.last_cmd
+        x_ref = c.x_ref if c is not None and c.start_step == s0.step else np.full(self.spec.model.d, np.nan)
+        u_ref = c.u_ref if c is not None and c.start_step == s0.step else np.full(self.spec.model.m, np.nan)
+        r["x_ref"].append(x_ref)
+        r["u_ref"].append(u_ref)
+        rtt = self.rtt_ms[-1] if self.rtt_ms and sel.source == buf.FRESH else float("nan")
+        r["rtt_ms"].append(rtt)
+        Kn = out.K_next
+        tel = AgentTelemetry(self.header(s0.step), s0.step * self.scn.dt, s0.x, x_ref, u_ref, out.u_m,
+                             r["u_adapt"][-1], out.u, Kn, float(np.linalg.norm(Kn + self.spec.W)),
+                             adaptive.lyapunov(Kn, self.spec.W, self.Gi), sel.source, out.saturated,
+                             self.deadline_misses, rtt)
+        self.tr.publish(self._k_tel, codec.encode(tel))
+
+    def _finish(self) -> None:
+        self.rec["x"].append(self.state.x)
+        self.rec["K"].append(self.state.K)
+        self.rec["V_a"].append(adaptive.lyapunov(self.state.K, self.spec.W, self.Gi))
+        self._publish_obs(final=True)
+        self.done = True
+
+    # ----------------------------------------------------------------- process drivers
+
+    def run(self, *, coordinator_timeout: float | None = None) -> None:
+        """Drive the node from its inbox (Zenoh): lockstep or realtime."""
+        timeout = coordinator_timeout or self.scn.cfg.runtime.coordinator_timeout
+        if self.clock == "realtime":
+            return self._run_realtime(timeout)
+        self.start()
+        while not self.done:
+            if self.coordinator_lost:
+                self._drain_nonblocking()
+                if not self.done:
+                    self._advance(received=False)
+                continue
+            try:
+                key, payload = self.inbox.get(timeout=timeout)
+            except queue.Empty:
+                self._lose_coordinator(f"no command for step {self.state.step} within {timeout:g} s")
+                continue
+            if key == "__coordinator_lost__":
+                self._lose_coordinator("its liveliness token disappeared")
+                continue
+            self.handle(key, payload)
+
+    def _drain_nonblocking(self) -> None:
+        while True:
+            try:
+                key, payload = self.inbox.get_nowait()
+            except queue.Empty:
+                return
+            if key.startswith("__"):
+                continue
+            cmd = self.decode(payload, Command)
+            if cmd is not None:
+                self._store(cmd)
+                if self.coordinator_lost:
+                    self.coordinator_lost = False
+                    self.event("info", f"coordinator back at step {self.state.step}")
+
+    def _lose_coordinator(self, why: str) -> None:
+        if not self.coordinator_lost:
+            self.coordinator_lost = True
+            self.event("warn", f"lost the coordinator at step {self.state.step} ({why}); "
+                               f"playing the buffered plan, then the '{self.fallback}' fallback")
+
+    def _run_realtime(self, timeout: float) -> None:
+        """Tick on the wall clock at ``dt / time_scale``; a late command is a deadline miss."""
+        period = self.scn.dt / self.time_scale
+        deadline = self.scn.cfg.runtime.deadline * period
+        self.start()
+        # step 0 waits for the first command (the coordinator solves the governor at join)
+        while not self.done and self.state.step == 0:
+            try:
+                key, payload = self.inbox.get(timeout=timeout)
+            except queue.Empty:
+                self._lose_coordinator(f"no first command within {timeout:g} s")
+                self._advance(received=False)
+                break
+            if key.startswith("__"):
+                continue
+            self.handle(key, payload)
+        t0 = time.perf_counter() - period * self.state.step
+        while not self.done:
+            t = self.state.step
+            tick = t0 + t * period
+            delay = tick - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            self._publish_obs()
+            received = False
+            while True:
+                remaining = tick + deadline - time.perf_counter()
+                if remaining <= 0:
+                    break
+                try:
+                    key, payload = self.inbox.get(timeout=remaining)
+                except queue.Empty:
+                    break
+                if key.startswith("__"):
+                    self._lose_coordinator("its liveliness token disappeared")
+                    continue
+                cmd = self.decode(payload, Command)
+                if cmd is None:
+                    continue
+                self._store(cmd)
+                if cmd.start_step == t:
+                    received = True
+                    break
+            if not received:
+                self.deadline_misses += 1
+            self._advance(received=received)
+
+    # ----------------------------------------------------------------- outputs
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        r = self.rec
+        T = len(r["u"])
+        out = {k: np.asarray(v, dtype=float) for k, v in r.items()}
+        out["t"] = np.arange(T + 1) * self.scn.dt
+        out["source"] = np.asarray(r["source"], dtype=np.int8)
+        out["saturated"] = np.asarray(r["saturated"], dtype=bool)
+        return out
+
+    def counters(self) -> dict[str, Any]:
+        return {"agent": self.sender, "steps": len(self.rec["u"]), "deadline_misses": self.deadline_misses,
+                "commands_missed": self.commands_missed, "plan_steps": self.plan_steps,
+                "fallback_steps": self.fallback_steps, "saturated_steps": self.saturated_steps,
+                "decode_errors": self.decode_errors, "round_trip_ms": percentiles(self.rtt_ms),
+                "coordinator_lost": self.coordinator_lost, "events": self.events,
+                "links": {k: l.counters() for k, l in (("up", self.uplink), ("down", self.downlink)) if l is not None}}
+
+    def save(self, directory: Path) -> None:
+        save_record(directory / f"agent-{self.sender}", self.arrays(), self.counters())

@@ -1,0 +1,87 @@
+"""Figures of a run (matplotlib, headless): states vs reference, controls, weights vs -W."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from cmda.scenario import Scenario  # noqa: E402
+
+
+def _save(fig, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def write_figures(out: Path, scn: Scenario, traj: dict[str, np.ndarray], *, baseline: dict[str, np.ndarray] | None = None) -> list[Path]:
+    paths = []
+    for a in scn.agents:
+        if f"{a.id}/x" not in traj:
+            continue
+        t = traj[f"{a.id}/t"]
+        x, xr = traj[f"{a.id}/x"], traj[f"{a.id}/x_ref"]
+        d = x.shape[1]
+        fig, axes = plt.subplots(d, 1, figsize=(7, 2.4 * d), sharex=True, squeeze=False)
+        for i in range(d):
+            ax = axes[i, 0]
+            ax.plot(t, xr[:, i], "k--", lw=1.2, label="reference $x^r$")
+            if baseline is not None and f"{a.id}/x" in baseline:
+                ax.plot(baseline[f"{a.id}/t"], baseline[f"{a.id}/x"][:, i], color="tab:orange", lw=1.2,
+                        label="tube MPC (no adaptation)")
+            ax.plot(t, x[:, i], color="tab:blue", lw=1.4, label="adaptive" if baseline is not None else "state")
+            ax.axhline(a.X.lo[i], color="tab:red", lw=0.6, alpha=0.5)
+            ax.axhline(a.X.hi[i], color="tab:red", lw=0.6, alpha=0.5)
+            ax.set_ylabel(f"$x_{i + 1}$")
+            ax.grid(alpha=0.3)
+        axes[0, 0].legend(loc="best", fontsize=8)
+        axes[0, 0].set_title(f"{scn.name} / {a.id}: states")
+        axes[-1, 0].set_xlabel("time [s]")
+        p = out / f"{a.id}_states.png"
+        _save(fig, p)
+        paths.append(p)
+
+        tu = t[:-1]
+        m = a.model.m
+        fig, axes = plt.subplots(m, 1, figsize=(7, 2.6 * m), sharex=True, squeeze=False)
+        for i in range(m):
+            ax = axes[i, 0]
+            ax.plot(tu, traj[f"{a.id}/u_mpc"][:, i], label="$u^m$ (MPC)")
+            ax.plot(tu, traj[f"{a.id}/u_adapt"][:, i], label="$u^a$ (adaptive)")
+            ax.plot(tu, traj[f"{a.id}/u"][:, i], "k", lw=1.0, label="$u$ applied")
+            ax.plot(tu, traj[f"{a.id}/u_ref"][:, i], "k--", lw=0.8, label="$u^r$")
+            ax.axhline(a.U.lo[i], color="tab:red", lw=0.6, alpha=0.5)
+            ax.axhline(a.U.hi[i], color="tab:red", lw=0.6, alpha=0.5)
+            ax.grid(alpha=0.3)
+        axes[0, 0].legend(loc="best", fontsize=8)
+        axes[0, 0].set_title(f"{scn.name} / {a.id}: control components")
+        axes[-1, 0].set_xlabel("time [s]")
+        p = out / f"{a.id}_controls.png"
+        _save(fig, p)
+        paths.append(p)
+
+        K = traj[f"{a.id}/K"]
+        fig, ax = plt.subplots(figsize=(7, 3))
+        mq = K.shape[1] * K.shape[2]
+        Kf = K.reshape(K.shape[0], mq)
+        negW = (-a.W).reshape(mq)
+        colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+        for j in range(mq):
+            c = colors[j % len(colors)]
+            ax.plot(t, Kf[:, j], color=c, lw=1.2, label=f"$K_{{{j + 1}}}$")
+            ax.axhline(negW[j], color=c, ls=":", lw=1.0)
+        ax.set_title(f"{scn.name} / {a.id}: learned weights $K_t$ (dotted: $-W$, plant ground truth)")
+        ax.set_xlabel("time [s]")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="best", fontsize=7, ncol=min(mq, 5))
+        p = out / f"{a.id}_weights.png"
+        _save(fig, p)
+        paths.append(p)
+    return paths

@@ -1,0 +1,66 @@
+"""Every Zenoh key expression cmda uses, in one place (docs/protocol.md)."""
+
+from __future__ import annotations
+
+import re
+
+ROOT = "cmda"
+_CHUNK = re.compile(r"[A-Za-z0-9_\-]{1,64}")
+
+
+def _check(part: str, what: str) -> str:
+    if not _CHUNK.fullmatch(part):
+        raise ValueError(f"{what}: expected 1-64 characters of [A-Za-z0-9_-], got {part!r}")
+    return part
+
+
+def obs(run: str, agent: str) -> str:
+    return f"{ROOT}/{_check(run, 'run id')}/obs/{_check(agent, 'agent id')}"
+
+
+def cmd(run: str, agent: str) -> str:
+    return f"{ROOT}/{_check(run, 'run id')}/cmd/{_check(agent, 'agent id')}"
+
+
+def telemetry(run: str, kind: str, sender: str) -> str:
+    return f"{ROOT}/{_check(run, 'run id')}/tel/{kind}/{_check(sender, 'sender')}"
+
+
+def alive(run: str, role: str, node: str) -> str:
+    return f"{ROOT}/{_check(run, 'run id')}/alive/{role}/{_check(node, 'node id')}"
+
+
+def all_obs(run: str) -> str:
+    return f"{ROOT}/{_check(run, 'run id')}/obs/*"
+
+
+def all_telemetry(run: str) -> str:
+    return f"{ROOT}/{_check(run, 'run id')}/tel/**"
+
+
+def all_alive(run: str, role: str = "*") -> str:
+    return f"{ROOT}/{_check(run, 'run id')}/alive/{role}/*"
+
+
+def whole_run(run: str) -> str:
+    return f"{ROOT}/{_check(run, 'run id')}/**"
+
+
+def last_chunk(key: str) -> str:
+    return key.rsplit("/", 1)[-1]
+
+
+def matches(pattern: str, key: str) -> bool:
+    """Zenoh key-expression matching for ``*`` (one chunk) and ``**`` (any chunks)."""
+    p, k = pattern.split("/"), key.split("/")
+
+    def rec(i: int, j: int) -> bool:
+        if i == len(p):
+            return j == len(k)
+        if p[i] == "**":
+            return any(rec(i + 1, jj) for jj in range(j, len(k) + 1))
+        if j == len(k):
+            return False
+        return (p[i] == "*" or p[i] == k[j]) and rec(i + 1, j + 1)
+
+    return rec(0, 0)

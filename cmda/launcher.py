@@ -1,0 +1,169 @@
+"""``cmda run`` over Zenoh: start, supervise and stop one process per node, then merge.
+
+The coordinator listens on a free ``tcp/127.0.0.1`` port that is passed to every agent (and
+to the dashboard). Children die with the launcher (``PR_SET_PDEATHSIG``), Ctrl-C/SIGTERM are
+forwarded, a child that fails is named and the others are stopped. Each node records to
+``<out>/nodes``; the launcher merges those records into the same outputs as the in-process
+runner.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from cmda.transport import free_port
+
+PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except OSError:
+        pass
+
+
+class LaunchFailed(RuntimeError):
+    pass
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    log: Path
+    proc: subprocess.Popen | None = None
+    critical: bool = True
+    returncode: int | None = None
+
+    def start(self) -> None:
+        self.log.parent.mkdir(parents=True, exist_ok=True)
+        fh = open(self.log, "wb")
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.proc = subprocess.Popen(self.argv, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                     preexec_fn=_die_with_parent, env=env)
+        fh.close()
+
+    def poll(self) -> int | None:
+        if self.proc is not None and self.returncode is None:
+            self.returncode = self.proc.poll()
+        return self.returncode
+
+    def stop(self, timeout: float = 10.0) -> None:
+        p = self.proc
+        if p is None or p.poll() is not None:
+            self.poll()
+            return
+        p.send_signal(signal.SIGTERM)
+        try:
+            p.wait(timeout)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(5)
+        self.poll()
+
+    def tail(self, n: int = 15) -> str:
+        try:
+            return "\n".join(self.log.read_text(errors="replace").splitlines()[-n:])
+        except OSError:
+            return ""
+
+
+@dataclass
+class Launch:
+    scenario: Path
+    run_id: str
+    work: Path            # the partial output directory
+    adapt: bool = True
+    steps: int | None = None
+    clock: str = "lockstep"
+    time_scale: float = 1.0
+    viewer: str = "save"
+    zenoh_config: str | None = None
+    timeout: float = 1800.0
+    children: list[Child] = field(default_factory=list)
+
+    def _cli(self, *args: str) -> list[str]:
+        return [sys.executable, "-m", "cmda.cli", *args]
+
+    def build(self, agent_ids: list[str]) -> str:
+        port = free_port()
+        endpoint = f"tcp/127.0.0.1:{port}"
+        nodes = self.work / "nodes"
+        logs = self.work / "logs"
+        common = ["--run-id", self.run_id]
+        if self.zenoh_config:
+            common += ["--zenoh-config", self.zenoh_config]
+        if self.viewer != "none":
+            rrd = self.work / "run.rrd"
+            dash = self._cli("dashboard", "--run-id", self.run_id, "--connect", endpoint, "--viewer", self.viewer,
+                             "--out", str(rrd), "--ready-file", str(logs / "dashboard.ready"))
+            if self.zenoh_config:
+                dash += ["--zenoh-config", self.zenoh_config]
+            self.children.append(Child("dashboard", dash, logs / "dashboard.log", critical=False))
+        extra = [] if self.adapt else ["--no-adapt"]
+        coord = self._cli("coordinator", str(self.scenario), *common, "--listen", endpoint, "--record-dir", str(nodes),
+                          *extra)
+        self.children.append(Child("coordinator", coord, logs / "coordinator.log"))
+        for aid in agent_ids:
+            args = self._cli("agent", str(self.scenario), "--id", aid, *common, "--connect", endpoint,
+                             "--record-dir", str(nodes), "--clock", self.clock, "--time-scale", str(self.time_scale),
+                             *extra)
+            if self.steps is not None:
+                args += ["--steps", str(self.steps)]
+            self.children.append(Child(f"agent {aid}", args, logs / f"agent-{aid}.log"))
+        return endpoint
+
+    def run(self, agent_ids: list[str], on_progress=None) -> None:
+        self.build(agent_ids)
+        stop_requested: list[int] = []
+
+        def on_signal(signum, frame):  # noqa: ARG001
+            stop_requested.append(signum)
+
+        old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            dash = next((c for c in self.children if c.name == "dashboard"), None)
+            if dash is not None:
+                dash.start()
+                ready = self.work / "logs" / "dashboard.ready"
+                t_end = time.monotonic() + 30
+                while not ready.exists() and dash.poll() is None and time.monotonic() < t_end:
+                    time.sleep(0.05)
+                if dash.poll() is not None:
+                    raise LaunchFailed(f"the dashboard exited with code {dash.returncode}:\n{dash.tail()}")
+            for c in self.children:
+                if c.proc is None:
+                    c.start()
+            t_end = time.monotonic() + self.timeout
+            nodes = [c for c in self.children if c.critical]
+            while True:
+                if stop_requested:
+                    raise LaunchFailed(f"interrupted by signal {stop_requested[0]}; stopped every process")
+                for c in self.children:
+                    rc = c.poll()
+                    if rc not in (None, 0) and c.critical:
+                        raise LaunchFailed(f"{c.name} failed with exit code {rc}:\n{c.tail()}")
+                if all(c.poll() == 0 for c in nodes):
+                    break
+                if time.monotonic() > t_end:
+                    raise LaunchFailed(f"timed out after {self.timeout:.0f} s; still running: "
+                                       f"{[c.name for c in nodes if c.poll() is None]}")
+                if on_progress is not None:
+                    on_progress()
+                time.sleep(0.05)
+            if dash is not None:
+                dash.stop(30)
+        finally:
+            for c in reversed(self.children):
+                c.stop()
+            for s, h in old.items():
+                signal.signal(s, h)

@@ -1,0 +1,141 @@
+"""Wire messages: one frozen dataclass per message (docs/protocol.md).
+
+Every message starts with a :class:`Header` (protocol version, run id, sender, sequence
+number, step, send time). Arrays are float64. Encoding lives in :mod:`cmda.codec`, key
+expressions in :mod:`cmda.keys`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+PROTOCOL_VERSION = 1
+
+
+@dataclass(frozen=True)
+class Header:
+    version: int
+    run_id: str
+    sender: str
+    seq: int
+    step: int
+    send_time: float  # seconds since the epoch, sender's clock
+
+
+@dataclass(frozen=True)
+class Observation:
+    """Agent -> coordinator at step ``t``: ``x_t``, ``u^a_t`` and what it applied at ``t-1``."""
+
+    header: Header
+    x: np.ndarray            # (d,)
+    u_a: np.ndarray          # (m,)  adaptive component K_t phi(x_t)
+    applied_plan_id: int     # plan whose element was applied at t-1 (-1: fallback / none)
+    applied_index: int       # index of that element in the plan (-1: fallback / none)
+    applied_u_m: np.ndarray  # (m,)  MPC component applied at t-1 (in-band acknowledgement)
+    applied_source: int      # 0 fresh, 1 buffered plan, 2 fallback (at t-1; -1 at t=0)
+    final: bool              # the agent has finished its run (x is x_T)
+
+
+@dataclass(frozen=True)
+class Command:
+    """Coordinator -> agent: the whole planned sequence from ``start_step``."""
+
+    header: Header
+    plan_id: int
+    start_step: int
+    u_plan: np.ndarray   # (N, m)   u^m_{s|s} .. u^m_{s+N-1|s}
+    x_plan: np.ndarray   # (N+1, d) planned nominal states
+    x_ref: np.ndarray    # (d,) x^r_s   (for the agent's telemetry)
+    u_ref: np.ndarray    # (m,) u^r_s
+    ok: bool             # False: the solver failed, this is the shifted previous plan
+    solve_ms: float
+    predicted: bool      # True: solved on a predicted state (observation missing)
+
+
+@dataclass(frozen=True)
+class AgentTelemetry:
+    header: Header
+    t: float
+    x: np.ndarray
+    x_ref: np.ndarray
+    u_ref: np.ndarray
+    u_m: np.ndarray
+    u_a: np.ndarray
+    u: np.ndarray
+    K: np.ndarray          # (m, q) K_{t+1} after the update
+    weight_error: float    # ||K + W||_F (ground truth, simulation only)
+    lyapunov: float        # V_a(K)
+    source: int
+    saturated: bool
+    deadline_misses: int
+    round_trip_ms: float   # state sent -> command received at this step (nan if none)
+
+
+@dataclass(frozen=True)
+class AgentInfo:
+    """Static description an agent publishes when it joins (for the dashboard)."""
+
+    header: Header
+    x_lo: np.ndarray
+    x_hi: np.ndarray
+    u_lo: np.ndarray
+    u_hi: np.ndarray
+    neg_W: np.ndarray      # -W: the ground truth the simulated plant knows
+    dt: float
+    steps: int
+
+
+@dataclass(frozen=True)
+class DesignInfo:
+    """What the coordinator designed for an agent (tightened sets, reference)."""
+
+    header: Header
+    agent: str
+    x_r_lo: np.ndarray
+    x_r_hi: np.ndarray
+    u_r_lo: np.ndarray
+    u_r_hi: np.ndarray
+    x_ref: np.ndarray      # (Ng+1, d) governor reference
+    u_ref: np.ndarray      # (Ng, m)
+
+
+@dataclass(frozen=True)
+class CoordinatorTelemetry:
+    header: Header
+    agent: str
+    solve_ms: float
+    step_ms: float
+    ok: bool
+    predicted: bool
+    failures: int
+    active_agents: int
+
+
+@dataclass(frozen=True)
+class LinkTelemetry:
+    header: Header
+    link: str               # e.g. "a1/up"
+    sent: int
+    delivered: int
+    dropped: int
+    duplicated: int
+    in_flight: int
+    loss_rate: float
+    delay_ms: float         # delay of the last delivered message (nan if none)
+
+
+@dataclass(frozen=True)
+class Event:
+    header: Header
+    level: str              # info | warn | error
+    text: str
+
+
+MESSAGE_TYPES: tuple[type, ...] = (Observation, Command, AgentTelemetry, AgentInfo, DesignInfo,
+                                   CoordinatorTelemetry, LinkTelemetry, Event)
+
+
+def empty(n: int) -> np.ndarray:
+    return np.zeros(n)

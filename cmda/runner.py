@@ -1,0 +1,58 @@
+"""In-process runner: the coordinator and every agent node on one deterministic bus."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from agent.node import AgentNode
+from cmda.scenario import Scenario
+from cmda.transport import InprocBus, InprocTransport
+from coordinator.node import CoordinatorNode
+
+
+class RunFailed(RuntimeError):
+    pass
+
+
+@dataclass
+class InprocRun:
+    coordinator: CoordinatorNode
+    agents: list[AgentNode]
+    bus: InprocBus
+
+
+def run_inproc(scn: Scenario, run_id: str, *, adapt: bool = True, steps: int | None = None,
+               observer: Callable[[str, bytes], None] | None = None, progress: Callable[[int], None] | None = None,
+               links: Any = None) -> InprocRun:
+    bus = InprocBus()
+    if observer is not None:
+        InprocTransport(bus, "observer").subscribe(f"cmda/{run_id}/tel/**", observer)
+    coord = CoordinatorNode(scn, InprocTransport(bus, "coordinator"), run_id, adapt=adapt)
+    agents = [AgentNode(scn, a.id, InprocTransport(bus, a.id), run_id, adapt=adapt, steps=steps) for a in scn.agents]
+    for a in agents:
+        a.start()
+    last = -1
+    while True:
+        n = bus.pump(limit=64)
+        coord._drain()
+        if coord.failed:
+            raise RunFailed(coord.failed)
+        if progress is not None:
+            done_steps = min(a.state.step for a in agents)
+            if done_steps != last:
+                progress(done_steps)
+                last = done_steps
+        if n == 0:
+            break
+    stuck = [a.sender for a in agents if not a.done]
+    if stuck:
+        raise RunFailed(f"agents {stuck} did not finish (no message left to deliver)")
+    return InprocRun(coord, agents, bus)
+
+
+def save_nodes(run: InprocRun, nodes_dir: Path) -> None:
+    run.coordinator.save(nodes_dir)
+    for a in run.agents:
+        a.save(nodes_dir)

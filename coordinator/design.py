@@ -1,0 +1,152 @@
+"""Offline design of each agent's controller from nominal information only.
+
+From the nominal model, the feature basis, the constraint sets and the scenario's bound
+``w_bound >= ||W||_F`` (the coordinator never reads ``W``) this computes
+
+* ``delta_phi >= ||phi(x, t)||`` and ``delta_g >= ||g(x)||`` over ``X`` (assumption (d)),
+* ``u^a_max`` of Lemma 2 and ``U' = {u : lo + u^a_max <= u <= hi - u^a_max}``,
+* ``w'_max = delta_g sqrt(lmax/lmin) ||W||_F delta_phi`` (Remark 1),
+* the tightened sets ``X_r``, ``U_r`` (given, none, or automatic for linear models),
+* the terminal weight ``Q_f`` (``lqr``: the DARE solution).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from agent.adaptive import ua_bound
+from cmda.models import Features, Model
+from cmda.scenario import AgentSpec, Box, Scenario, TighteningAutoCfg, TighteningGivenCfg, as_box, as_matrix
+
+
+@dataclass(frozen=True)
+class NominalAgent:
+    """What the coordinator knows of an agent: everything but ``W``."""
+
+    id: str
+    index: int
+    model: Model
+    features: Features
+    X: Box
+    U: Box
+    x_e: np.ndarray
+    u_e: np.ndarray
+    w_bound: float
+    x0: np.ndarray  # the scenario's initial state (the coordinator uses the reported one)
+
+
+def nominal(spec: AgentSpec) -> NominalAgent:
+    return NominalAgent(spec.id, spec.index, spec.model, spec.features, spec.X, spec.U, spec.x_e, spec.u_e,
+                        spec.w_bound, spec.x0)
+
+
+@dataclass(frozen=True)
+class AgentDesign:
+    agent: NominalAgent
+    delta_phi: float
+    delta_g: float
+    ua_max: float
+    w_prime: float
+    U_prime: Box
+    X_r: Box
+    U_r: Box
+    Qf: np.ndarray
+    Q_mpc: np.ndarray
+    R_mpc: np.ndarray
+    Q_gov: np.ndarray
+    R_gov: np.ndarray
+    tightening: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def U_prime_empty(self) -> bool:
+        return bool(np.any(self.U_prime.lo > self.U_prime.hi))
+
+
+def _grid(box: Box, n: int) -> np.ndarray:
+    axes = [np.linspace(lo, hi, n) for lo, hi in zip(box.lo, box.hi)]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(axes))
+
+
+def sample_points(box: Box, n_total: int = 4000) -> np.ndarray:
+    d = box.lo.size
+    per = max(2, int(round(n_total ** (1.0 / d))))
+    return _grid(box, min(per, 201))
+
+
+def feature_bound(features: Features, X: Box, t_max: float) -> float:
+    """``max ||phi(x, t)||`` over a grid of ``X`` (corners included) and, if time-dependent, of ``t``."""
+    if features.kind == "sin_t":
+        return 1.0
+    pts = sample_points(X)
+    ts = np.linspace(0.0, max(t_max, 2 * np.pi), 200) if features.time_dependent else np.array([0.0])
+    best = 0.0
+    for t in ts:
+        for x in pts:
+            best = max(best, float(np.linalg.norm(features(x, float(t)))))
+    return best
+
+
+def input_gain_bound(model: Model, X: Box, U: Box) -> float:
+    """``max ||g(x)||`` (``g = dF/du``) over grids of ``X`` and ``U``; exact ``||B||`` when linear."""
+    if model.B is not None:
+        return float(np.linalg.norm(model.B, 2))
+    best = 0.0
+    for x in sample_points(X, 900):
+        for u in _grid(U, 5):
+            g = model.input_jacobian(x, u)
+            if np.all(np.isfinite(g)):  # points where the model is singular (CSTR at z = 0) are skipped
+                best = max(best, float(np.linalg.norm(g, 2)))
+    return best
+
+
+def lqr_terminal(model: Model, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    from coordinator.tightening import lqr_gain
+
+    K, P = lqr_gain(model.A, model.B, Q, R)
+    return K, P
+
+
+def design_agent(scn: Scenario, spec: AgentSpec | NominalAgent) -> AgentDesign:
+    a = spec if isinstance(spec, NominalAgent) else nominal(spec)
+    cfg = scn.cfg
+    src = scn.source
+    d, m = a.model.d, a.model.m
+    Q_mpc = as_matrix(cfg.mpc.Q, d, d, "mpc.Q", src)
+    R_mpc = as_matrix(cfg.mpc.R, m, m, "mpc.R", src)
+    Q_gov = as_matrix(cfg.governor.Q, d, d, "governor.Q", src)
+    R_gov = as_matrix(cfg.governor.R, m, m, "governor.R", src)
+    delta_phi = feature_bound(a.features, a.X, cfg.steps * cfg.dt)
+    delta_g = input_gain_bound(a.model, a.X, a.U)
+    lam = np.linalg.eigvalsh(scn.Gamma)
+    ua_max = ua_bound(scn.Gamma, a.w_bound, delta_phi)
+    w_prime = delta_g * float(np.sqrt(lam[-1] / lam[0])) * a.w_bound * delta_phi
+    U_prime = Box(a.U.lo + ua_max, a.U.hi - ua_max)
+    info: dict[str, Any] = {"mode": cfg.tightening.mode}
+    if cfg.mpc.Qf == "lqr":
+        _, Qf = lqr_terminal(a.model, Q_mpc, R_mpc)
+    else:
+        Qf = as_matrix(cfg.mpc.Qf, d, d, "mpc.Qf", src)
+    t = cfg.tightening
+    if isinstance(t, TighteningGivenCfg):
+        X_r = as_box(t.x, d, "tightening.x", src)
+        U_r = as_box(t.u, m, "tightening.u", src)
+    elif isinstance(t, TighteningAutoCfg):
+        from coordinator.tightening import lqr_gain, tighten_box
+
+        Qt = as_matrix(t.Q, d, d, "tightening.Q", src) if t.Q is not None else Q_mpc
+        Rt = as_matrix(t.R, m, m, "tightening.R", src) if t.R is not None else R_mpc
+        K_anc, _ = lqr_gain(a.model.A, a.model.B, Qt, Rt)
+        if np.any(U_prime.lo > U_prime.hi):  # Lemma 2 fails: nothing left to tighten
+            return AgentDesign(a, delta_phi, delta_g, ua_max, w_prime, U_prime, Box(a.X.lo, a.X.hi), U_prime, Qf,
+                               Q_mpc, R_mpc, Q_gov, R_gov, {**info, "empty": True, "K": K_anc.tolist()})
+        res = tighten_box(a.model.A, a.model.B, K_anc, a.X.lo, a.X.hi, U_prime.lo, U_prime.hi,
+                          ball_radius=w_prime, alpha=t.alpha)
+        X_r, U_r = Box(res.x_lo, res.x_hi), Box(res.u_lo, res.u_hi)
+        info.update(K=K_anc.tolist(), terms=res.terms, alpha=res.alpha, max_relative_error=res.max_relative_error,
+                    z_x=np.asarray(res.z_x).tolist(), z_u=np.asarray(res.z_u).tolist(), empty=bool(res.empty))
+    else:  # none: X_r = X, U_r = U'
+        X_r, U_r = a.X, U_prime
+    return AgentDesign(a, delta_phi, delta_g, ua_max, w_prime, U_prime, X_r, U_r, Qf, Q_mpc, R_mpc, Q_gov, R_gov, info)

@@ -1,0 +1,220 @@
+"""The coordinator node: serves agents as they come.
+
+On an agent's first observation it designs its controller (offline, nominal information
+only), solves the reference governor from the reported state and then answers every
+observation with a command packet (the whole planned sequence). Agents that disappear
+(liveliness token gone) are reported with how fast that was noticed; the others keep being
+served. Missing observations (netem) are bridged by predicting the state with the nominal
+model and the inputs the agent acknowledged.
+"""
+
+from __future__ import annotations
+
+import queue
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cmda import codec, keys
+from cmda.messages import Command, CoordinatorTelemetry, DesignInfo, Event, Observation
+from cmda.node import NodeBase, percentiles, save_record
+from cmda.scenario import Scenario
+from cmda.transport import InprocTransport, Transport
+from coordinator.core import AgentController
+from coordinator.design import AgentDesign, design_agent, nominal
+
+ROLE = "coordinator"
+
+
+class _Served:
+    def __init__(self, ctrl: AgentController):
+        self.ctrl = ctrl
+        self.joined = False
+        self.done = False
+        self.lost = False
+        self.last_seen = 0.0
+        self.last_step = -1
+        self.steps: list[int] = []
+        self.x_ref: list[np.ndarray] = []
+        self.u_ref: list[np.ndarray] = []
+        self.solve_ms: list[float] = []
+        self.step_ms: list[float] = []
+        self.ok: list[bool] = []
+        self.predicted: list[bool] = []
+        self.observations_missed = 0
+
+
+class CoordinatorNode(NodeBase):
+    def __init__(self, scn: Scenario, transport: Transport, run_id: str, *, adapt: bool = True,
+                 designs: dict[str, AgentDesign] | None = None, downlinks: dict[str, Any] | None = None,
+                 uplinks: dict[str, Any] | None = None):
+        super().__init__(run_id, ROLE)
+        self.scn, self.tr, self.adapt = scn, transport, adapt
+        self.designs = designs or {a.id: design_agent(scn, nominal(a)) for a in scn.agents}
+        self.served = {aid: _Served(AgentController(scn, d, adapt=adapt)) for aid, d in self.designs.items()}
+        self.downlinks = downlinks or {}
+        self.uplinks = uplinks or {}
+        self.direct = isinstance(transport, InprocTransport)
+        self.failed: str | None = None
+        self._k_tel = keys.telemetry(run_id, "coordinator", ROLE)
+        self._k_event = keys.telemetry(run_id, "event", ROLE)
+        transport.subscribe(keys.all_obs(run_id), self._on_bytes)
+        transport.watch_liveliness(keys.all_alive(run_id, "agent"), self._on_agent_alive)
+        transport.declare_token(keys.alive(run_id, ROLE, ROLE))
+
+    # ----------------------------------------------------------------- callbacks
+
+    def _on_bytes(self, key: str, payload: bytes) -> None:
+        if self.direct:
+            self.handle(key, payload)
+        else:
+            self.enqueue(key, payload)
+
+    def _on_agent_alive(self, key: str, alive: bool) -> None:
+        self.inbox.put(("__alive__/" + keys.last_chunk(key), b"1" if alive else b"0"))
+        if self.direct:
+            self._drain()
+
+    @property
+    def done(self) -> bool:
+        return all(s.done or s.lost for s in self.served.values()) or self.failed is not None
+
+    def event(self, level: str, text: str) -> None:
+        self.log(level, text)
+        self.tr.publish(self._k_event, codec.encode(Event(self.header(0), level, text)))
+
+    # ----------------------------------------------------------------- protocol
+
+    def handle(self, key: str, payload: bytes) -> None:
+        if key.startswith("__alive__/"):
+            return self._liveliness(keys.last_chunk(key), payload == b"1")
+        obs = self.decode(payload, Observation)
+        if obs is None:
+            return
+        aid = keys.last_chunk(key)
+        s = self.served.get(aid)
+        if s is None or obs.header.sender != aid:
+            self.decode_errors += 1
+            self.log("warn", f"dropped an observation on {key} from {obs.header.sender!r}: not an agent of this scenario")
+            return
+        self._on_observation(aid, s, obs)
+
+    def _liveliness(self, aid: str, alive: bool) -> None:
+        s = self.served.get(aid)
+        if s is None:
+            return
+        if alive:
+            if s.lost:
+                s.lost = False
+                self.event("info", f"agent {aid} is back")
+            return
+        if not s.done and not s.lost:
+            s.lost = True
+            noticed = (time.time() - s.last_seen) * 1e3 if s.last_seen else float("nan")
+            self.event("warn", f"agent {aid} disappeared at step {s.last_step} "
+                               f"(noticed {noticed:.1f} ms after its last message); serving the others")
+
+    def _on_observation(self, aid: str, s: _Served, obs: Observation) -> None:
+        t_in = time.perf_counter()
+        s.last_seen = time.time()
+        if obs.final:
+            s.done = True
+            return
+        step = obs.header.step
+        if step <= s.last_step:
+            return  # duplicate or stale
+        if not s.joined:
+            try:
+                ref = s.ctrl.join(obs.x)
+            except Exception as exc:  # GovernorInfeasible or a solver error: reported, node stops
+                self.failed = f"agent {aid}: {exc}"
+                self.event("error", self.failed)
+                return
+            s.joined = True
+            d = s.ctrl.design
+            info = DesignInfo(self.header(step), aid, d.X_r.lo, d.X_r.hi, d.U_r.lo, d.U_r.hi, ref.x, ref.u)
+            self.tr.publish(keys.telemetry(self.run_id, "design", aid), codec.encode(info))
+            self.event("info", f"agent {aid} joined at step {step}; governor solved in {ref.solve_ms:.1f} ms")
+        for missing in range(s.last_step + 1, step):
+            s.observations_missed += 1
+        s.last_step = step
+        u_a = obs.u_a if self.adapt else np.zeros_like(obs.u_a)
+        plan = s.ctrl.command(step, obs.x, u_a)
+        r = plan.result
+        cmd = Command(self.header(step), step, step, r.u_plan, r.x_plan, plan.x_ref, plan.u_ref, r.ok, r.solve_ms,
+                      False)
+        data = codec.encode(cmd)
+        link = self.downlinks.get(aid)
+        if link is not None:
+            link.send(data, step)
+        else:
+            self.tr.publish(keys.cmd(self.run_id, aid), data)
+        step_ms = (time.perf_counter() - t_in) * 1e3
+        s.steps.append(step)
+        s.x_ref.append(plan.x_ref)
+        s.u_ref.append(plan.u_ref)
+        s.solve_ms.append(r.solve_ms)
+        s.step_ms.append(step_ms)
+        s.ok.append(r.ok)
+        s.predicted.append(False)
+        active = sum(1 for v in self.served.values() if v.joined and not (v.done or v.lost))
+        tel = CoordinatorTelemetry(self.header(step), aid, r.solve_ms, step_ms, r.ok, False, s.ctrl.failures, active)
+        self.tr.publish(self._k_tel, codec.encode(tel))
+
+    # ----------------------------------------------------------------- drivers
+
+    def _drain(self) -> None:
+        while True:
+            try:
+                key, payload = self.inbox.get_nowait()
+            except queue.Empty:
+                return
+            self.handle(key, payload)
+
+    def run(self, stop: Any = None) -> None:
+        """Serve until every scenario agent has finished or disappeared (or ``stop`` is set)."""
+        while not self.done and not (stop is not None and stop.is_set()):
+            try:
+                key, payload = self.inbox.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            self.handle(key, payload)
+
+    # ----------------------------------------------------------------- outputs
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        out: dict[str, np.ndarray] = {}
+        for aid, s in self.served.items():
+            out[f"{aid}/steps"] = np.asarray(s.steps, dtype=np.int64)
+            d, m = s.ctrl.agent.model.d, s.ctrl.agent.model.m
+            out[f"{aid}/x_ref"] = np.asarray(s.x_ref, dtype=float).reshape(-1, d)
+            out[f"{aid}/u_ref"] = np.asarray(s.u_ref, dtype=float).reshape(-1, m)
+            out[f"{aid}/solve_ms"] = np.asarray(s.solve_ms, dtype=float)
+            out[f"{aid}/step_ms"] = np.asarray(s.step_ms, dtype=float)
+            out[f"{aid}/ok"] = np.asarray(s.ok, dtype=bool)
+            out[f"{aid}/predicted"] = np.asarray(s.predicted, dtype=bool)
+            ref = s.ctrl.ref
+            out[f"{aid}/gov_x"] = ref.x if ref is not None else np.zeros((0, d))
+            out[f"{aid}/gov_u"] = ref.u if ref is not None else np.zeros((0, m))
+        return out
+
+    def counters(self) -> dict[str, Any]:
+        agents = {}
+        for aid, s in self.served.items():
+            d = s.ctrl.design
+            agents[aid] = {"joined": s.joined, "done": s.done, "lost": s.lost,
+                           "mpc_failures": s.ctrl.failures, "observations_missed": s.observations_missed,
+                           "solve_ms": percentiles(s.solve_ms), "step_ms": percentiles(s.step_ms),
+                           "governor_ms": s.ctrl.ref.solve_ms if s.ctrl.ref is not None else None,
+                           "X_r": [d.X_r.lo.tolist(), d.X_r.hi.tolist()], "U_r": [d.U_r.lo.tolist(), d.U_r.hi.tolist()],
+                           "ua_max": d.ua_max, "w_prime": d.w_prime}
+        all_solve = [v for s in self.served.values() for v in s.solve_ms]
+        all_step = [v for s in self.served.values() for v in s.step_ms]
+        return {"agents": agents, "solve_ms": percentiles(all_solve), "step_ms": percentiles(all_step),
+                "decode_errors": self.decode_errors, "failed": self.failed, "events": self.events,
+                "links": {aid: {"down": l.counters()} for aid, l in self.downlinks.items()}}
+
+    def save(self, directory: Path) -> None:
+        save_record(directory / "coordinator", self.arrays(), self.counters())

@@ -1,0 +1,28 @@
+# Example 1 of the paper: the stirred-tank reactor of Mayne et al. (2011) with a periodic
+# matched disturbance w_t = W sin t, W = 2. Every number is the paper's.
+name: cstr_assumptions
+description: CSTR with W small enough (0.01) that (e), Lemma 2 and U_r in U prime hold (variant).
+dt: 0.5
+steps: 400
+seed: 0
+model: {kind: cstr, substeps: 4}
+features: {kind: sin_t}
+constraints:
+  x: {lo: [0.0, 0.0], hi: [2.0, 2.0]}
+  u: {lo: [0.0], hi: [2.0]}
+equilibrium: {x: [0.2632, 0.6519], u: [0.7583]}
+# The paper's N = 40 (20 s) is infeasible for the governor: the reactor needs ~100 s at
+# minimum cooling to ignite. `cmda check` reports the shortest feasible horizon (221);
+# we use 240 (docs/reproduction.md). The tracking MPC keeps N = 40.
+governor: {horizon: 240, Q: 0.5, R: 0.5}
+tightening:
+  mode: given              # X_r = X, U_r = [0.02, 2]
+  x: {lo: [0.0, 0.0], hi: [2.0, 2.0]}
+  u: {lo: [0.02], hi: [1.98]}   # U_r inside U' = [0.02, 1.98]
+mpc: {horizon: 40, Q: 0.5, R: 0.5, Qf: 100000.0, beta: 1.0}
+adaptation: {Gamma: 1.5, epsilon: 0.1}
+agents:
+  - id: reactor
+    x0: [0.9831, 0.3918]
+    W: [[0.01]]
+    w_bound: 0.01

@@ -1,0 +1,41 @@
+# Example 2 of the paper: two wing-rock aircraft, one common (nominal) controller, local adaptation.
+# Every number is the paper's; the open points (units of the states and of the saturation
+# threshold) are decided in docs/reproduction.md.
+name: wingrock
+description: Two wing-rock agents (paper Example 2), W(1) = 5 Wbar, W(2) = 6 Wbar.
+dt: 0.05
+steps: 300
+seed: 0
+model:
+  kind: linear
+  A: [[1.0, 0.05], [0.0, 1.0]]
+  B: [[0.0], [0.05]]
+features:
+  kind: wingrock
+  threshold: auto          # 0.1 * max_{x in X} ||beta(x)||_inf
+  threshold_fraction: 0.1
+  # States are in degrees (x0, X of the paper); the feature basis and W act on radians and
+  # the disturbance W phi is returned in deg/s^2. Decided by experiment (docs/reproduction.md):
+  # with beta evaluated in degrees the disturbance exceeds U and both controllers diverge.
+  input_scale: 0.017453292519943295   # pi/180: degrees -> radians
+  output_scale: 57.29577951308232     # 180/pi: rad/s^2 -> deg/s^2
+constraints:
+  x: {lo: [-30.0, -15.0], hi: [30.0, 15.0]}
+  u: {lo: [-60.0], hi: [60.0]}
+equilibrium: {x: [0.0, 0.0], u: [0.0]}
+governor: {horizon: 100, Q: 1.0, R: 0.1}
+# The Remark-1 tube (auto tightening from w_bound) is empty for these W: the matched apparent
+# disturbance alone needs more input than U' leaves (cmda check scenarios/wingrock_tube.yaml
+# shows the construction where it fits). The paper's file keeps X_r = X and U_r = U'.
+tightening: {mode: none}
+mpc: {horizon: 20, Q: 1.0, R: 0.1, Qf: lqr, beta: 1.0}
+adaptation: {Gamma: 1.5, epsilon: 1.0}
+agents:
+  - id: a1
+    x0: [-10.0, 6.0]
+    W: [[0.7070, 2.7520, -0.3120, 0.0475, 0.1075]]     # 5 * Wbar
+    w_bound: 2.87                                     # ||W(1)||_F = 2.861
+  - id: a2
+    x0: [10.0, -10.0]
+    W: [[0.8484, 3.3024, -0.3744, 0.0570, 0.1290]]     # 6 * Wbar
+    w_bound: 3.44                                     # ||W(2)||_F = 3.433
