@@ -587,10 +587,12 @@ class Dashboard:
         n = len(rows)
         steps = np.fromiter((r.header.step for r in rows), dtype=np.int64, count=n)
         idx = self._indexes(steps, a)
-        col = {"up": [[31, 119, 180]], "down": [[255, 127, 14]]}.get(direction, [[127, 127, 127]])
+        base = {"up": 0, "down": 1}.get(direction, 7)
         for f in ("loss_rate", "delay_ms", "dropped", "in_flight"):
             path = f"links/{a}/{direction}/{f}"
-            self._style_once(path, rr.SeriesLines(names=f"{direction} {f}", colors=col, widths=1.5))
+            col = _colors_at([base], 0.5 if f == "in_flight" else 0.0)
+            self._style_once(path, rr.SeriesLines(names=f"{direction} {f}", colors=col,
+                                                  widths=1.0 if f == "in_flight" else 1.5))
             self._send(path, idx, np.fromiter((float(getattr(r, f)) for r in rows), dtype=np.float64, count=n))
 
 

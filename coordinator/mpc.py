@@ -103,7 +103,7 @@ class LinearTrackingMPC(_Base):
         self._solver = osqp.OSQP()
         lo, hi = np.tile(U.lo, N), np.tile(U.hi, N)
         self._solver.setup(sp.triu(sp.csc_matrix(H), format="csc"), np.zeros(N * m), sp.eye(N * m, format="csc"), lo, hi,
-                           verbose=False, eps_abs=eps, eps_rel=eps, max_iter=max_iter, polishing=True,
+                           verbose=False, eps_abs=eps, eps_rel=eps, max_iter=max_iter, polishing=False,
                            warm_starting=True)
 
     def solve(self, x: np.ndarray, t: int, u_a: np.ndarray) -> MpcResult:
@@ -167,21 +167,22 @@ class NonlinearTrackingMPC(_Base):
         p = np.concatenate([x, xr[1:].reshape(-1), ur.reshape(-1)])
         lbx = np.concatenate([np.full((N + 1) * d, -np.inf), np.tile(self.U.lo - u_a, N)])
         ubx = np.concatenate([np.full((N + 1) * d, np.inf), np.tile(self.U.hi - u_a, N)])
-        if self._w0 is None:
-            w0 = np.concatenate([xr.reshape(-1), np.clip(ur, self.U.lo - u_a, self.U.hi - u_a).reshape(-1)])
+        cold = np.concatenate([xr.reshape(-1), np.clip(ur, self.U.lo - u_a, self.U.hi - u_a).reshape(-1)])
+        cold[:d] = x
+        attempts = [(cold, {})] if self._w0 is None else [(self._w0.copy(), {"lam_g0": self._lam_g, "lam_x0": self._lam_x}),
+                                                         (cold, {})]
+        status, z, st = "not solved", None, {}
+        for w0, args in attempts:  # warm start first; a failed warm start is retried from the reference
             w0[:d] = x
-            args = {}
-        else:
-            w0 = self._w0.copy()
-            w0[:d] = x
-            args = {"lam_g0": self._lam_g, "lam_x0": self._lam_x}
-        w0[(N + 1) * d:] = np.clip(w0[(N + 1) * d:], lbx[(N + 1) * d:], ubx[(N + 1) * d:])
-        sol = self._S(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=0, ubg=0, **args)
+            w0[(N + 1) * d:] = np.clip(w0[(N + 1) * d:], lbx[(N + 1) * d:], ubx[(N + 1) * d:])
+            sol = self._S(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=0, ubg=0, **args)
+            st = self._S.stats()
+            status = str(st.get("return_status", "?"))
+            if st.get("success", False):
+                z = np.asarray(sol["x"]).reshape(-1)
+                break
         ms = (time.perf_counter() - t0) * 1e3
-        st = self._S.stats()
-        status = str(st.get("return_status", "?"))
-        z = np.asarray(sol["x"]).reshape(-1)
-        if not st.get("success", False):
+        if z is None:
             self._w0 = None
             return self._fallback(status, ms, x, u_a)
         xp = z[:(N + 1) * d].reshape(N + 1, d)

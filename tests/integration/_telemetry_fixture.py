@@ -50,12 +50,12 @@ def per_step(run: str, agents: list[str], step: int, *, dt: float = 0.01, seq: i
         ct = msg.CoordinatorTelemetry(_hdr(run, "coordinator", seq, step, dt), a, 2.0 + np.sin(t + ph),
                                       2.5 + np.sin(t + ph), True, False, step // 60, len(agents))
         out.append((keys.telemetry(run, "coordinator", "coordinator"), codec.encode(ct)))
-        for direction, loss in (("up", 0.05), ("down", 0.1)):
+        for direction, loss, delay in (("up", 0.05, 5.0), ("down", 0.1, 8.0)):
             sent = step + 1
             dropped = int(sent * loss)
             lt = msg.LinkTelemetry(_hdr(run, "coordinator", seq, step, dt), f"{a}/{direction}", sent,
                                    sent - dropped, dropped, 0, step % 3, dropped / sent,
-                                   5.0 + 2.0 * np.sin(t * 4 + ph))
+                                   delay + 2.0 * np.sin(t * 4 + ph))
             out.append((keys.telemetry(run, "link", f"{a}-{direction}"), codec.encode(lt)))
     return out
 
@@ -95,7 +95,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--period", type=float, default=0.0, help="sleep between steps [s]")
     p.add_argument("--wait-peer", type=float, default=10.0, help="wait for a Zenoh peer at most this long [s]")
-    p.add_argument("--settle", type=float, default=0.5, help="sleep after the peer appeared [s]")
+    p.add_argument("--settle", type=float, default=0.3, help="sleep after the peer appeared [s]")
+    p.add_argument("--wait-stdin", action="store_true", help="wait for a line on stdin before publishing")
     p.add_argument("--out", required=True)
     args = p.parse_args(argv)
     from cmda.transport import ZenohTransport
@@ -105,9 +106,13 @@ def main(argv: list[str] | None = None) -> int:
     h = hashlib.sha256()
     count = 0
     try:
+        print("fixture: session open", flush=True)
         end = time.monotonic() + args.wait_peer
         while args.wait_peer > 0 and not list(tr.session.info.peers_zid()) and time.monotonic() < end:
             time.sleep(0.02)
+        if args.wait_stdin:
+            print("fixture: waiting for stdin", flush=True)
+            sys.stdin.readline()
         time.sleep(args.settle)
         print("fixture: publishing", flush=True)
 
