@@ -20,7 +20,7 @@ from agent import adaptive
 from agent import buffer as buf
 from agent.core import AgentParams, AgentState, StepOutput, initial_state, step
 from cmda import codec, keys
-from cmda.messages import AgentInfo, AgentTelemetry, Command, Event, Observation
+from cmda.messages import AgentInfo, AgentTelemetry, Command, Envelope, Event, Observation
 from cmda.node import NodeBase, percentiles, save_record
 from cmda.scenario import Scenario
 from cmda.transport import InprocTransport, Transport
@@ -29,7 +29,7 @@ from cmda.transport import InprocTransport, Transport
 class AgentNode(NodeBase):
     def __init__(self, scn: Scenario, agent_id: str, transport: Transport, run_id: str, *, adapt: bool = True,
                  steps: int | None = None, clock: str = "lockstep", time_scale: float = 1.0,
-                 uplink: Any = None, downlink: Any = None):
+                 uplink: Any = None):
         super().__init__(run_id, agent_id)
         self.scn, self.tr = scn, transport
         spec = scn.agent(agent_id)
@@ -54,7 +54,10 @@ class AgentNode(NodeBase):
         self.saturated_steps = 0
         self.sent_at: dict[int, float] = {}
         self.rtt_ms: list[float] = []
-        self.uplink, self.downlink = uplink, downlink  # netem links (None: transparent)
+        # netem: this agent's uplink (a netem.Link, None: no emulation); the downlink is the coordinator's
+        self.uplink = None
+        self.pending: list[tuple[float, int, Command]] = []  # lockstep: commands not yet arrived (virtual time)
+        self.deadline_frac = rt.deadline
         self.Gi = self.params.Gamma_inv
         self.rec: dict[str, list[Any]] = {k: [] for k in
                                           ("x", "u_mpc", "u_adapt", "u", "K", "V_a", "source", "saturated",
@@ -65,6 +68,12 @@ class AgentNode(NodeBase):
         self._k_info = keys.telemetry(run_id, "agent_info", agent_id)
         self._k_event = keys.telemetry(run_id, "event", agent_id)
         self.direct = isinstance(transport, InprocTransport)
+        if uplink is not None:
+            from netem.runtime import LockstepSender, RealtimeSender
+
+            self.uplink = (RealtimeSender(uplink, lambda data: self.tr.publish(self._k_obs, data))
+                           if clock == "realtime" else LockstepSender(uplink))
+            self._k_link = keys.telemetry(run_id, "link", f"{agent_id}-up")
         transport.subscribe(self._k_cmd, self._on_bytes)
         transport.watch_liveliness(keys.all_alive(run_id, "coordinator"), self._on_coordinator)
         self._coordinator_seen = False
@@ -108,10 +117,22 @@ class AgentNode(NodeBase):
                           self.last_u_m, sel.source if sel else -1, final)
         self.sent_at[s.step] = time.perf_counter()
         data = codec.encode(obs)
-        if self.uplink is not None:
+        if self.uplink is None or final or s.step == 0:
+            # the join (step 0) and the final observation are control-plane: never emulated
+            self.tr.publish(self._k_obs, data)
+        elif self.clock == "realtime":
             self.uplink.send(data, s.step)
         else:
-            self.tr.publish(self._k_obs, data)
+            arrivals = self.uplink.fate(data, s.step * self.scn.dt, s.step)
+            env = Envelope(self.header(s.step), self.uplink.name, arrivals, data if arrivals.size else b"")
+            self.tr.publish(self._k_obs, codec.encode(env))
+        if self.uplink is not None and not final:
+            self._publish_link_telemetry(s.step)
+
+    def _publish_link_telemetry(self, step: int) -> None:
+        from netem.runtime import link_telemetry
+
+        self.tr.publish(self._k_link, codec.encode(link_telemetry(self.header(step), self.uplink)))
 
     def _adaptive(self, s: AgentState) -> tuple[np.ndarray, np.ndarray]:
         from agent.core import adaptive_component
@@ -119,13 +140,37 @@ class AgentNode(NodeBase):
         return adaptive_component(self.params, s)
 
     def handle(self, key: str, payload: bytes) -> None:
-        """Lockstep handling of one incoming command (in-process and in-process-per-node)."""
-        cmd = self.decode(payload, Command)
-        if cmd is None or self.done:
+        """Lockstep handling of one incoming command or emulated-link envelope."""
+        msg = self.decode(payload)
+        if msg is None or self.done:
             return
-        self._store(cmd)
-        if cmd.start_step == self.state.step:
+        if isinstance(msg, Envelope):
+            return self._on_envelope(msg)
+        if not isinstance(msg, Command):
+            self.decode_errors += 1
+            return
+        self._store(msg)
+        if msg.start_step == self.state.step:
             self._advance(received=True)
+
+    def _on_envelope(self, env: Envelope) -> None:
+        """The coordinator's step ``s`` has passed; release what has arrived by our deadline."""
+        if env.deliver_at.size:
+            cmd = self.decode(env.payload, Command)
+            if cmd is not None:
+                for t_arr in env.deliver_at:
+                    self.pending.append((float(t_arr), cmd.plan_id, cmd))
+        if env.header.step != self.state.step:
+            return
+        t = self.state.step
+        now = (t + self.deadline_frac) * self.scn.dt
+        self.pending.sort(key=lambda p: (p[0], p[1]))
+        due = [p for p in self.pending if p[0] <= now + 1e-12]
+        self.pending = [p for p in self.pending if p[0] > now + 1e-12]
+        for _, _, cmd in due:
+            self._store(cmd)
+        received = self.plan is not None and self.plan.start_step == t
+        self._advance(received=received)
 
     def _store(self, cmd: Command) -> None:
         t_rx = time.perf_counter()
@@ -182,6 +227,8 @@ class AgentNode(NodeBase):
         self.tr.publish(self._k_tel, codec.encode(tel))
 
     def _finish(self) -> None:
+        if self.uplink is not None:
+            self.uplink.finish(self.state.step * self.scn.dt)
         self.rec["x"].append(self.state.x)
         self.rec["K"].append(self.state.K)
         self.rec["V_a"].append(adaptive.lyapunov(self.state.K, self.spec.W, self.Gi))
@@ -297,7 +344,7 @@ class AgentNode(NodeBase):
                 "fallback_steps": self.fallback_steps, "saturated_steps": self.saturated_steps,
                 "decode_errors": self.decode_errors, "round_trip_ms": percentiles(self.rtt_ms),
                 "coordinator_lost": self.coordinator_lost, "events": self.events,
-                "links": {k: l.counters() for k, l in (("up", self.uplink), ("down", self.downlink)) if l is not None}}
+                "links": {"up": self.uplink.counters()} if self.uplink is not None else {}}
 
     def save(self, directory: Path) -> None:
         save_record(directory / f"agent-{self.sender}", self.arrays(), self.counters())

@@ -88,7 +88,7 @@ def _execute(scn, scenario_path: Path, work: Path, *, mode: str, transport: str,
             from cmda.launcher import Launch, LaunchFailed
 
             launch = Launch(scenario_path, run_id, work, adapt=adapt, steps=steps, clock=clock,
-                            time_scale=time_scale, viewer=viewer, zenoh_config=zenoh_config)
+                            time_scale=time_scale, viewer=viewer, zenoh_config=zenoh_config, seed=scn.cfg.seed)
             started = time.monotonic()
 
             def tick() -> None:
@@ -114,9 +114,19 @@ def _execute(scn, scenario_path: Path, work: Path, *, mode: str, transport: str,
     return {"traj": traj, "metrics": met}
 
 
+def _sigterm_as_interrupt() -> None:
+    """SIGTERM to ``cmda run`` behaves like Ctrl-C: ``<out>.failed`` is left, not ``<out>.partial``."""
+
+    def handler(signum, frame):  # noqa: ARG001
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, handler)
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from cmda import check, report
 
+    _sigterm_as_interrupt()
     scn = _load(args.scenario)
     if args.seed is not None:
         scn = _with_seed(scn, args.seed)
@@ -224,11 +234,16 @@ def cmd_coordinator(args: argparse.Namespace) -> int:
     from coordinator.node import CoordinatorNode
 
     scn = _load(args.scenario)
+    if args.seed is not None:
+        scn = _with_seed(scn, args.seed)
     run_id = _run_id(args.run_id or scn.name)
     stop = _stop_event()
     tr = _transport("coordinator", args, listen_default=None if args.connect else [DEFAULT_ENDPOINT])
     try:
-        node = CoordinatorNode(scn, tr, run_id, adapt=not args.no_adapt)
+        from netem.runtime import coordinator_downlinks
+
+        node = CoordinatorNode(scn, tr, run_id, adapt=not args.no_adapt, downlinks=coordinator_downlinks(scn),
+                               clock=args.clock)
         print(f"coordinator: run {run_id}, serving {[a.id for a in scn.agents]}", flush=True)
         node.run(stop)
         if args.record_dir:
@@ -251,12 +266,16 @@ def cmd_agent(args: argparse.Namespace) -> int:
     ids = [a.id for a in scn.agents]
     if args.id not in ids:
         raise CliError(f"--id: expected one of {ids}, got {args.id!r}")
+    if args.seed is not None:
+        scn = _with_seed(scn, args.seed)
     run_id = _run_id(args.run_id or scn.name)
     stop = _stop_event()
     tr = _transport(f"agent-{args.id}", args, listen_default=None)
     try:
+        from netem.runtime import agent_uplink
+
         node = AgentNode(scn, args.id, tr, run_id, adapt=not args.no_adapt, steps=args.steps, clock=args.clock,
-                         time_scale=args.time_scale)
+                         time_scale=args.time_scale, uplink=agent_uplink(scn, args.id))
         # wait for the coordinator's liveliness token before starting (agents may start first)
         seen = threading.Event()
         tr.watch_liveliness(keys.all_alive(run_id, "coordinator"), lambda k, alive: alive and seen.set())
@@ -305,6 +324,7 @@ def _zenoh_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh endpoint to listen on (repeatable)")
     p.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh endpoint to connect to (repeatable)")
     p.add_argument("--zenoh-config", metavar="FILE.json5", help="a Zenoh configuration file (honoured as given)")
+    p.add_argument("--seed", type=int, help="override the scenario seed (every node of a run must agree)")
 
 
 def parser() -> argparse.ArgumentParser:
@@ -337,6 +357,8 @@ def parser() -> argparse.ArgumentParser:
     _zenoh_flags(co)
     co.add_argument("--record-dir", metavar="DIR", help="write the node's record here when it finishes")
     co.add_argument("--no-adapt", action="store_true")
+    co.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep",
+                    help="the agents' clock (decides how emulated links deliver)")
     co.set_defaults(fn=cmd_coordinator)
 
     ag = sub.add_parser("agent", help="run one agent node")

@@ -2,7 +2,8 @@
 
 Layout: ``b"CM"`` magic, ``u8`` message type, then the fields in declaration order,
 little-endian: ``int`` -> i64, ``float`` -> f64, ``bool`` -> u8, ``str`` -> u16 length + UTF-8,
-``ndarray`` -> u8 ndim, ndim x u32 dims, f64 data, and the nested ``Header`` inline.
+``ndarray`` -> u8 ndim, ndim x u32 dims, f64 data, ``bytes`` -> u32 length + raw bytes, and the
+nested ``Header`` inline.
 
 Chosen by measurement (benchmarks/codec.py): fixed-layout struct packing is several times
 faster than JSON or msgpack for these small numeric messages and carries no schema ambiguity.
@@ -34,7 +35,7 @@ def _kinds(cls: type) -> list[tuple[str, str]]:
     out = []
     for f in dataclasses.fields(cls):
         h = hints[f.name]
-        kind = {int: "i", float: "f", bool: "b", str: "s", np.ndarray: "a", msg.Header: "h"}.get(h)
+        kind = {int: "i", float: "f", bool: "b", str: "s", np.ndarray: "a", bytes: "y", msg.Header: "h"}.get(h)
         if kind is None:  # pragma: no cover - guarded by the unit tests
             raise TypeError(f"{cls.__name__}.{f.name}: unsupported field type {h}")
         out.append((f.name, kind))
@@ -57,6 +58,9 @@ def _enc(obj: object, parts: list[bytes]) -> None:
             b = str(v).encode()
             parts.append(_U16.pack(len(b)))
             parts.append(b)
+        elif kind == "y":
+            parts.append(_U32.pack(len(v)))
+            parts.append(bytes(v))
         elif kind == "a":
             a = np.ascontiguousarray(v, dtype="<f8")
             parts.append(_U8.pack(a.ndim))
@@ -93,6 +97,13 @@ def _dec(cls: type, buf: memoryview, off: int) -> tuple[object, int]:
             if off + n > len(buf):
                 raise DecodeError("truncated string")
             vals[name] = bytes(buf[off:off + n]).decode()
+            off += n
+        elif kind == "y":
+            n = _U32.unpack_from(buf, off)[0]
+            off += 4
+            if off + n > len(buf):
+                raise DecodeError("truncated bytes")
+            vals[name] = bytes(buf[off:off + n])
             off += n
         elif kind == "a":
             nd = _U8.unpack_from(buf, off)[0]

@@ -23,12 +23,17 @@ from cmda.transport import free_port
 PR_SET_PDEATHSIG = 1
 
 
-def _die_with_parent() -> None:  # runs in the child between fork and exec
-    try:
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-    except OSError:
-        pass
+try:  # loaded here, not in the forked child (dlopen after fork is not safe with threads)
+    _LIBC = ctypes.CDLL("libc.so.6", use_errno=True)
+except OSError:  # pragma: no cover - not glibc
+    _LIBC = None
+
+
+def _die_with_parent(parent: int) -> None:  # runs in the child between fork and exec
+    if _LIBC is not None:
+        _LIBC.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    if os.getppid() != parent:  # the launcher died before prctl: no signal will come
+        os._exit(1)
 
 
 class LaunchFailed(RuntimeError):
@@ -48,8 +53,9 @@ class Child:
         self.log.parent.mkdir(parents=True, exist_ok=True)
         fh = open(self.log, "wb")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
+        parent = os.getpid()
         self.proc = subprocess.Popen(self.argv, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                     preexec_fn=_die_with_parent, env=env)
+                                     preexec_fn=lambda: _die_with_parent(parent), env=env)
         fh.close()
 
     def poll(self) -> int | None:
@@ -89,6 +95,7 @@ class Launch:
     viewer: str = "save"
     zenoh_config: str | None = None
     timeout: float = 1800.0
+    seed: int | None = None
     children: list[Child] = field(default_factory=list)
 
     def _cli(self, *args: str) -> list[str]:
@@ -100,6 +107,8 @@ class Launch:
         nodes = self.work / "nodes"
         logs = self.work / "logs"
         common = ["--run-id", self.run_id]
+        if self.seed is not None:
+            common += ["--seed", str(self.seed)]
         if self.zenoh_config:
             common += ["--zenoh-config", self.zenoh_config]
         if self.viewer != "none":
@@ -111,7 +120,7 @@ class Launch:
             self.children.append(Child("dashboard", dash, logs / "dashboard.log", critical=False))
         extra = [] if self.adapt else ["--no-adapt"]
         coord = self._cli("coordinator", str(self.scenario), *common, "--listen", endpoint, "--record-dir", str(nodes),
-                          *extra)
+                          "--clock", self.clock, *extra)
         self.children.append(Child("coordinator", coord, logs / "coordinator.log"))
         for aid in agent_ids:
             args = self._cli("agent", str(self.scenario), "--id", aid, *common, "--connect", endpoint,

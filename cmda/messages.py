@@ -133,8 +133,26 @@ class Event:
     text: str
 
 
+@dataclass(frozen=True)
+class Envelope:
+    """An emulated-link wrapper used with ``--clock lockstep`` when the scenario has ``links:``.
+
+    The sending node decides the fate of the inner message with its seeded ``netem.Link`` and
+    always sends the envelope, so that the receiver can advance its virtual clock
+    deterministically: ``deliver_at`` holds the virtual arrival time of every surviving copy
+    (empty: the message was lost; two entries: duplicated). The receiver releases the payload
+    only when its virtual clock reaches ``deliver_at``; a lost message gives it nothing but the
+    fact that the sender's step has passed. ``header.step`` is the inner message's step.
+    """
+
+    header: Header
+    link: str
+    deliver_at: np.ndarray   # (k,) virtual arrival times [s] of the surviving copies
+    payload: bytes           # the encoded inner message (empty when k == 0)
+
+
 MESSAGE_TYPES: tuple[type, ...] = (Observation, Command, AgentTelemetry, AgentInfo, DesignInfo,
-                                   CoordinatorTelemetry, LinkTelemetry, Event)
+                                   CoordinatorTelemetry, LinkTelemetry, Event, Envelope)
 
 
 def empty(n: int) -> np.ndarray:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
 from agent.node import AgentNode
 from cmda.scenario import Scenario
@@ -24,13 +24,17 @@ class InprocRun:
 
 
 def run_inproc(scn: Scenario, run_id: str, *, adapt: bool = True, steps: int | None = None,
-               observer: Callable[[str, bytes], None] | None = None, progress: Callable[[int], None] | None = None,
-               links: Any = None) -> InprocRun:
+               observer: Callable[[str, bytes], None] | None = None,
+               progress: Callable[[int], None] | None = None) -> InprocRun:
     bus = InprocBus()
     if observer is not None:
         InprocTransport(bus, "observer").subscribe(f"cmda/{run_id}/tel/**", observer)
-    coord = CoordinatorNode(scn, InprocTransport(bus, "coordinator"), run_id, adapt=adapt)
-    agents = [AgentNode(scn, a.id, InprocTransport(bus, a.id), run_id, adapt=adapt, steps=steps) for a in scn.agents]
+    from netem.runtime import agent_uplink, coordinator_downlinks
+
+    coord = CoordinatorNode(scn, InprocTransport(bus, "coordinator"), run_id, adapt=adapt,
+                            downlinks=coordinator_downlinks(scn))
+    agents = [AgentNode(scn, a.id, InprocTransport(bus, a.id), run_id, adapt=adapt, steps=steps,
+                        uplink=agent_uplink(scn, a.id)) for a in scn.agents]
     for a in agents:
         a.start()
     last = -1

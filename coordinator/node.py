@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from cmda import codec, keys
-from cmda.messages import Command, CoordinatorTelemetry, DesignInfo, Event, Observation
+from cmda.messages import Command, CoordinatorTelemetry, DesignInfo, Envelope, Event, Observation
 from cmda.node import NodeBase, percentiles, save_record
 from cmda.scenario import Scenario
 from cmda.transport import InprocTransport, Transport
@@ -44,19 +44,29 @@ class _Served:
         self.ok: list[bool] = []
         self.predicted: list[bool] = []
         self.observations_missed = 0
+        self.x_hat: np.ndarray | None = None   # state used at the last step (received or predicted)
+        self.u_a = None                        # last reported adaptive component
+        self.u_m = None                        # first element of the last command sent
 
 
 class CoordinatorNode(NodeBase):
     def __init__(self, scn: Scenario, transport: Transport, run_id: str, *, adapt: bool = True,
                  designs: dict[str, AgentDesign] | None = None, downlinks: dict[str, Any] | None = None,
-                 uplinks: dict[str, Any] | None = None):
+                 clock: str = "lockstep"):
         super().__init__(run_id, ROLE)
         self.scn, self.tr, self.adapt = scn, transport, adapt
         self.designs = designs or {a.id: design_agent(scn, nominal(a)) for a in scn.agents}
         self.served = {aid: _Served(AgentController(scn, d, adapt=adapt)) for aid, d in self.designs.items()}
-        self.downlinks = downlinks or {}
-        self.uplinks = uplinks or {}
         self.direct = isinstance(transport, InprocTransport)
+        self.clock = clock
+        self.downlinks: dict[str, Any] = {}
+        if downlinks:
+            from netem.runtime import LockstepSender, RealtimeSender
+
+            for aid, link in downlinks.items():
+                k = keys.cmd(run_id, aid)
+                self.downlinks[aid] = (RealtimeSender(link, lambda data, k=k: self.tr.publish(k, data))
+                                       if clock == "realtime" else LockstepSender(link))
         self.failed: str | None = None
         self._k_tel = keys.telemetry(run_id, "coordinator", ROLE)
         self._k_event = keys.telemetry(run_id, "event", ROLE)
@@ -90,16 +100,24 @@ class CoordinatorNode(NodeBase):
     def handle(self, key: str, payload: bytes) -> None:
         if key.startswith("__alive__/"):
             return self._liveliness(keys.last_chunk(key), payload == b"1")
-        obs = self.decode(payload, Observation)
-        if obs is None:
+        msg = self.decode(payload)
+        if msg is None:
             return
         aid = keys.last_chunk(key)
         s = self.served.get(aid)
-        if s is None or obs.header.sender != aid:
+        if not isinstance(msg, (Observation, Envelope)) or s is None or msg.header.sender != aid:
             self.decode_errors += 1
-            self.log("warn", f"dropped an observation on {key} from {obs.header.sender!r}: not an agent of this scenario")
+            self.log("warn", f"dropped a {type(msg).__name__} on {key} from {msg.header.sender!r}: "
+                             "not an observation of an agent of this scenario")
             return
-        self._on_observation(aid, s, obs)
+        if isinstance(msg, Envelope):
+            if msg.deliver_at.size == 0:
+                return self._on_missing(aid, s, msg.header.step)
+            obs = self.decode(msg.payload, Observation)
+            if obs is not None:
+                self._on_observation(aid, s, obs, arrival=float(msg.deliver_at[0]))
+            return
+        self._on_observation(aid, s, msg)
 
     def _liveliness(self, aid: str, alive: bool) -> None:
         s = self.served.get(aid)
@@ -116,11 +134,25 @@ class CoordinatorNode(NodeBase):
             self.event("warn", f"agent {aid} disappeared at step {s.last_step} "
                                f"(noticed {noticed:.1f} ms after its last message); serving the others")
 
-    def _on_observation(self, aid: str, s: _Served, obs: Observation) -> None:
+    def _on_missing(self, aid: str, s: _Served, step: int) -> None:
+        """Lockstep, lost observation: predict ``x_t`` with the nominal model and answer anyway."""
+        s.last_seen = time.time()
+        if step <= s.last_step or not s.joined or s.x_hat is None:
+            return
+        s.observations_missed += 1
+        a = s.ctrl.agent
+        u_prev = a.U.clip(s.u_m + s.u_a)  # what the agent applied if our last command arrived
+        x_pred = a.model.step(s.x_hat, u_prev)
+        self._serve(aid, s, step, x_pred, s.u_a, predicted=True, arrival=None, t_in=time.perf_counter())
+
+    def _on_observation(self, aid: str, s: _Served, obs: Observation, arrival: float | None = None) -> None:
         t_in = time.perf_counter()
         s.last_seen = time.time()
         if obs.final:
             s.done = True
+            link = self.downlinks.get(aid)
+            if link is not None:
+                link.finish(obs.header.step * self.scn.dt)
             return
         step = obs.header.step
         if step <= s.last_step:
@@ -137,20 +169,35 @@ class CoordinatorNode(NodeBase):
             info = DesignInfo(self.header(step), aid, d.X_r.lo, d.X_r.hi, d.U_r.lo, d.U_r.hi, ref.x, ref.u)
             self.tr.publish(keys.telemetry(self.run_id, "design", aid), codec.encode(info))
             self.event("info", f"agent {aid} joined at step {step}; governor solved in {ref.solve_ms:.1f} ms")
-        for missing in range(s.last_step + 1, step):
-            s.observations_missed += 1
-        s.last_step = step
+        s.observations_missed += max(0, step - s.last_step - 1)  # realtime: gaps in the steps received
         u_a = obs.u_a if self.adapt else np.zeros_like(obs.u_a)
-        plan = s.ctrl.command(step, obs.x, u_a)
+        self._serve(aid, s, step, obs.x, u_a, predicted=False, arrival=arrival, t_in=t_in)
+
+    def _serve(self, aid: str, s: _Served, step: int, x: np.ndarray, u_a: np.ndarray, *, predicted: bool,
+               arrival: float | None, t_in: float) -> None:
+        s.last_step = step
+        s.x_hat, s.u_a = np.asarray(x, float), np.asarray(u_a, float)
+        plan = s.ctrl.command(step, x, u_a)
         r = plan.result
+        s.u_m = r.u_plan[0]
         cmd = Command(self.header(step), step, step, r.u_plan, r.x_plan, plan.x_ref, plan.u_ref, r.ok, r.solve_ms,
-                      False)
+                      predicted)
         data = codec.encode(cmd)
         link = self.downlinks.get(aid)
-        if link is not None:
+        k = keys.cmd(self.run_id, aid)
+        if link is None:
+            self.tr.publish(k, data)
+        elif self.clock == "realtime":
             link.send(data, step)
         else:
-            self.tr.publish(keys.cmd(self.run_id, aid), data)
+            now = step * self.scn.dt if arrival is None else max(step * self.scn.dt, arrival)
+            arrivals = link.fate(data, now, step)
+            self.tr.publish(k, codec.encode(Envelope(self.header(step), link.name, arrivals,
+                                                     data if arrivals.size else b"")))
+            from netem.runtime import link_telemetry
+
+            self.tr.publish(keys.telemetry(self.run_id, "link", f"{aid}-down"),
+                            codec.encode(link_telemetry(self.header(step), link)))
         step_ms = (time.perf_counter() - t_in) * 1e3
         s.steps.append(step)
         s.x_ref.append(plan.x_ref)
@@ -158,9 +205,9 @@ class CoordinatorNode(NodeBase):
         s.solve_ms.append(r.solve_ms)
         s.step_ms.append(step_ms)
         s.ok.append(r.ok)
-        s.predicted.append(False)
+        s.predicted.append(predicted)
         active = sum(1 for v in self.served.values() if v.joined and not (v.done or v.lost))
-        tel = CoordinatorTelemetry(self.header(step), aid, r.solve_ms, step_ms, r.ok, False, s.ctrl.failures, active)
+        tel = CoordinatorTelemetry(self.header(step), aid, r.solve_ms, step_ms, r.ok, predicted, s.ctrl.failures, active)
         self.tr.publish(self._k_tel, codec.encode(tel))
 
     # ----------------------------------------------------------------- drivers

@@ -174,6 +174,13 @@ class _LinkCore:
     def trace(self) -> list[TraceRecord]:
         return [] if self._trace is None else self._trace
 
+    def brief(self) -> dict[str, float]:
+        """Cheap per-step summary (for telemetry): counts, realised loss rate, last delay [s]."""
+        return {"sent": self._sent, "delivered": self._delivered, "dropped": self._dropped,
+                "duplicated": self._duplicated, "in_flight": len(self._heap),
+                "loss_rate": self._orig_dropped / self._sent if self._sent else 0.0,
+                "last_delay": self._delays[-1] if self._delays else math.nan}
+
     def counters(self, bins: int = 20) -> dict[str, Any]:
         """Statistics; ``sent + duplicated == delivered + dropped + in_flight`` always holds.
 

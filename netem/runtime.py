@@ -1,0 +1,125 @@
+"""Adapters that put a :class:`netem.Link` between a node and its transport.
+
+The emulation sits in the *sending* node (egress, as netem does): the coordinator owns the
+downlinks ``<agent>/down``, each agent its uplink ``<agent>/up``. Both draw from streams
+spawned from ``(seed, link name)``, so a given seed gives every message the same fate
+in-process and across processes.
+
+* :class:`LockstepSender` (``--clock lockstep``): virtual time ``t = step * dt``. The fate of
+  each message is decided at send time and an :class:`cmda.messages.Envelope` carrying the
+  virtual arrival times of the surviving copies is *always* published, so that the receiver
+  can advance deterministically; the receiver holds the payload until its virtual clock
+  reaches the arrival time, and gets nothing but the fact of the step for a lost message.
+* :class:`RealtimeSender` (``--clock realtime``): wall-clock time since the node started; a
+  dispatcher thread publishes each surviving copy when it is due; lost copies are never sent.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Callable
+
+import numpy as np
+
+from netem.link import Link
+
+Publish = Callable[[bytes], None]
+
+
+def link_telemetry(header, sender) -> "LinkTelemetry":
+    """A :class:`cmda.messages.LinkTelemetry` from a sender's cheap counters."""
+    from cmda.messages import LinkTelemetry
+
+    b = sender.link.brief()
+    return LinkTelemetry(header, sender.name, b["sent"], b["delivered"], b["dropped"], b["duplicated"], b["in_flight"],
+                         b["loss_rate"], b["last_delay"] * 1e3)
+
+
+def agent_uplink(scn, agent_id: str) -> Link | None:
+    """The agent's uplink ``<agent>/up`` from the scenario's ``links:`` (None without one)."""
+    if scn.links is None:
+        return None
+    from netem.link import links_for_agent
+
+    return links_for_agent(scn.links, agent_id, scn.cfg.seed)[0]
+
+
+def coordinator_downlinks(scn) -> dict[str, Link]:
+    """The coordinator's downlinks ``<agent>/down`` for every agent (empty without ``links:``)."""
+    if scn.links is None:
+        return {}
+    from netem.link import links_for_agent
+
+    return {a.id: links_for_agent(scn.links, a.id, scn.cfg.seed)[1] for a in scn.agents}
+
+
+class LockstepSender:
+    def __init__(self, link: Link):
+        self.link = link
+        self._last_now = 0.0
+
+    @property
+    def name(self) -> str:
+        return self.link.name
+
+    def fate(self, data: bytes, now: float, step: int) -> np.ndarray:
+        """Send one message at virtual time ``now``; return the arrival times of the copies that survive."""
+        now = max(now, self._last_now)
+        self._last_now = now
+        n = len(self.link.trace)
+        self.link.send(data, now, size=len(data), step=step)
+        times = sorted(r.deliver_at for r in self.link.trace[n:] if r.fate == "delivered")
+        self.link.poll(now)  # virtual-time bookkeeping: copies due by now count as delivered
+        return np.asarray(times, dtype=float)
+
+    def finish(self, now: float) -> None:
+        """At the end of the run: copies due by ``now`` are delivered, the rest stay in flight."""
+        self.link.poll(max(now, self._last_now))
+
+    def counters(self) -> dict:
+        return self.link.counters()
+
+
+class RealtimeSender:
+    def __init__(self, link: Link, publish: Publish):
+        self.link, self.publish = link, publish
+        self.t0 = time.perf_counter()
+        self._cv = threading.Condition()
+        self._stop = False
+        self._thread = threading.Thread(target=self._loop, name=f"netem-{link.name}", daemon=True)
+        self._thread.start()
+
+    @property
+    def name(self) -> str:
+        return self.link.name
+
+    def now(self) -> float:
+        return time.perf_counter() - self.t0
+
+    def send(self, data: bytes, step: int) -> None:
+        with self._cv:
+            self.link.send(data, self.now(), size=len(data), step=step)
+            self._cv.notify()
+
+    def _loop(self) -> None:
+        while True:
+            with self._cv:
+                if self._stop:
+                    return
+                due = self.link.next_due()
+                wait = None if due is None else max(0.0, due - self.now())
+                if wait is None or wait > 0:
+                    self._cv.wait(timeout=wait if wait is not None else 0.5)
+                ready = self.link.poll(self.now())
+            for d in ready:
+                self.publish(d.payload)  # outside the lock: publishing may block briefly
+
+    def finish(self, now: float | None = None) -> None:
+        with self._cv:
+            self._stop = True
+            self._cv.notify()
+        self._thread.join(2.0)
+
+    def counters(self) -> dict:
+        return self.link.counters()
