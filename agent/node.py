@@ -348,3 +348,7 @@ class AgentNode(NodeBase):
 
     def save(self, directory: Path) -> None:
         save_record(directory / f"agent-{self.sender}", self.arrays(), self.counters())
+        if self.uplink is not None:
+            from netem.runtime import save_traces
+
+            save_traces(directory, [self.uplink])

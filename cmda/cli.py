@@ -46,7 +46,8 @@ def _fresh_out(path: Path) -> None:
 
 
 def _execute(scn, scenario_path: Path, work: Path, *, mode: str, transport: str, clock: str, time_scale: float,
-             steps: int | None, viewer: str, quiet: bool, zenoh_config: str | None) -> dict[str, Any]:
+             steps: int | None, viewer: str, quiet: bool, zenoh_config: str | None,
+             replay_links: str | None = None) -> dict[str, Any]:
     from cmda import report
 
     adapt = mode == "adaptive"
@@ -77,8 +78,9 @@ def _execute(scn, scenario_path: Path, work: Path, *, mode: str, transport: str,
                     bar.refresh()
 
             try:
-                run = run_inproc(scn, run_id, adapt=adapt, steps=steps, observer=observer, progress=progress)
-            except RunFailed as exc:
+                run = run_inproc(scn, run_id, adapt=adapt, steps=steps, observer=observer, progress=progress,
+                                 replay_links=Path(replay_links) if replay_links else None)
+            except (RunFailed, FileNotFoundError) as exc:
                 raise CliError(str(exc)) from None
             finally:
                 if dash is not None:
@@ -88,7 +90,8 @@ def _execute(scn, scenario_path: Path, work: Path, *, mode: str, transport: str,
             from cmda.launcher import Launch, LaunchFailed
 
             launch = Launch(scenario_path, run_id, work, adapt=adapt, steps=steps, clock=clock,
-                            time_scale=time_scale, viewer=viewer, zenoh_config=zenoh_config, seed=scn.cfg.seed)
+                            time_scale=time_scale, viewer=viewer, zenoh_config=zenoh_config, seed=scn.cfg.seed,
+                            replay_links=replay_links)
             started = time.monotonic()
 
             def tick() -> None:
@@ -152,7 +155,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             sub = work / mode if args.compare else work
             results[mode] = _execute(scn, Path(args.scenario), sub, mode=mode, transport=args.transport,
                                      clock=args.clock, time_scale=args.time_scale, steps=args.steps,
-                                     viewer=args.viewer, quiet=args.quiet, zenoh_config=args.zenoh_config)
+                                     viewer=args.viewer, quiet=args.quiet, zenoh_config=args.zenoh_config,
+                                     replay_links=_replay_dir(args, mode))
         if args.compare:
             for mode in modes:
                 report.write_outputs(work / mode, scn, results[mode]["traj"], results[mode]["metrics"], figures=False)
@@ -183,6 +187,17 @@ def _summary(results: dict[str, Any], out: Path, quiet: bool) -> None:
                   f"cost={m['cost']:.4g} weight_error={m['weight_error']:.4g} "
                   f"max_state_violation={m['max_state_violation']:.3g} saturated_steps={m['saturated_steps']}")
     print(f"outputs in {out}")
+
+
+def _replay_dir(args: argparse.Namespace, mode: str) -> str | None:
+    """``--replay-links RUN``: the recorded link traces of an earlier run (its ``nodes/``)."""
+    if not args.replay_links:
+        return None
+    base = Path(args.replay_links)
+    for cand in (base / "nodes", base / mode / "nodes", base):
+        if any(cand.glob("link-*.json.gz")):
+            return str(cand)
+    raise CliError(f"--replay-links: expected a run directory with recorded link traces, got {str(base)!r}")
 
 
 def _with_seed(scn, seed: int):
@@ -242,8 +257,11 @@ def cmd_coordinator(args: argparse.Namespace) -> int:
     try:
         from netem.runtime import coordinator_downlinks
 
-        node = CoordinatorNode(scn, tr, run_id, adapt=not args.no_adapt, downlinks=coordinator_downlinks(scn),
-                               clock=args.clock)
+        try:
+            downlinks = coordinator_downlinks(scn, args.replay_links)
+        except FileNotFoundError as exc:
+            raise CliError(str(exc)) from None
+        node = CoordinatorNode(scn, tr, run_id, adapt=not args.no_adapt, downlinks=downlinks, clock=args.clock)
         print(f"coordinator: run {run_id}, serving {[a.id for a in scn.agents]}", flush=True)
         node.run(stop)
         if args.record_dir:
@@ -274,8 +292,12 @@ def cmd_agent(args: argparse.Namespace) -> int:
     try:
         from netem.runtime import agent_uplink
 
+        try:
+            uplink = agent_uplink(scn, args.id, args.replay_links)
+        except FileNotFoundError as exc:
+            raise CliError(str(exc)) from None
         node = AgentNode(scn, args.id, tr, run_id, adapt=not args.no_adapt, steps=args.steps, clock=args.clock,
-                         time_scale=args.time_scale, uplink=agent_uplink(scn, args.id))
+                         time_scale=args.time_scale, uplink=uplink)
         # wait for the coordinator's liveliness token before starting (agents may start first)
         seen = threading.Event()
         tr.watch_liveliness(keys.all_alive(run_id, "coordinator"), lambda k, alive: alive and seen.set())
@@ -325,6 +347,7 @@ def _zenoh_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh endpoint to connect to (repeatable)")
     p.add_argument("--zenoh-config", metavar="FILE.json5", help="a Zenoh configuration file (honoured as given)")
     p.add_argument("--seed", type=int, help="override the scenario seed (every node of a run must agree)")
+    p.add_argument("--replay-links", metavar="DIR", help="replay the link traces recorded in DIR (a run's nodes/)")
 
 
 def parser() -> argparse.ArgumentParser:
@@ -345,6 +368,8 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--viewer", choices=["spawn", "serve", "save", "none"], default="save",
                    help="Rerun dashboard: save run.rrd (default), serve the web viewer, spawn the native viewer")
     r.add_argument("--zenoh-config", metavar="FILE.json5")
+    r.add_argument("--replay-links", metavar="RUN_DIR",
+                   help="replay the realised link traces of an earlier run instead of drawing new fates")
     r.add_argument("--quiet", action="store_true", help="no progress bar, no assumption table")
     r.set_defaults(fn=cmd_run)
 
@@ -382,6 +407,10 @@ def parser() -> argparse.ArgumentParser:
     d.add_argument("--out", metavar="FILE.rrd")
     d.add_argument("--ready-file", help=argparse.SUPPRESS)
     d.set_defaults(fn=cmd_dashboard)
+
+    from cmda import sweep
+
+    sweep.add_parser(sub)
     return ap
 
 

@@ -96,6 +96,7 @@ class Launch:
     zenoh_config: str | None = None
     timeout: float = 1800.0
     seed: int | None = None
+    replay_links: str | None = None
     children: list[Child] = field(default_factory=list)
 
     def _cli(self, *args: str) -> list[str]:
@@ -109,6 +110,8 @@ class Launch:
         common = ["--run-id", self.run_id]
         if self.seed is not None:
             common += ["--seed", str(self.seed)]
+        if self.replay_links:
+            common += ["--replay-links", str(self.replay_links)]
         if self.zenoh_config:
             common += ["--zenoh-config", self.zenoh_config]
         if self.viewer != "none":

@@ -25,16 +25,16 @@ class InprocRun:
 
 def run_inproc(scn: Scenario, run_id: str, *, adapt: bool = True, steps: int | None = None,
                observer: Callable[[str, bytes], None] | None = None,
-               progress: Callable[[int], None] | None = None) -> InprocRun:
+               progress: Callable[[int], None] | None = None, replay_links: Path | None = None) -> InprocRun:
     bus = InprocBus()
     if observer is not None:
         InprocTransport(bus, "observer").subscribe(f"cmda/{run_id}/tel/**", observer)
     from netem.runtime import agent_uplink, coordinator_downlinks
 
     coord = CoordinatorNode(scn, InprocTransport(bus, "coordinator"), run_id, adapt=adapt,
-                            downlinks=coordinator_downlinks(scn))
+                            downlinks=coordinator_downlinks(scn, replay_links))
     agents = [AgentNode(scn, a.id, InprocTransport(bus, a.id), run_id, adapt=adapt, steps=steps,
-                        uplink=agent_uplink(scn, a.id)) for a in scn.agents]
+                        uplink=agent_uplink(scn, a.id, replay_links)) for a in scn.agents]
     for a in agents:
         a.start()
     last = -1

@@ -36,22 +36,51 @@ def link_telemetry(header, sender) -> "LinkTelemetry":
                          b["loss_rate"], b["last_delay"] * 1e3)
 
 
-def agent_uplink(scn, agent_id: str) -> Link | None:
-    """The agent's uplink ``<agent>/up`` from the scenario's ``links:`` (None without one)."""
+def trace_path(directory, name: str):
+    """Where a node saves (and a replay reads) the realised trace of link ``name``."""
+    from pathlib import Path
+
+    return Path(directory) / f"link-{name.replace('/', '-')}.json.gz"
+
+
+def _replay(replay_dir, name: str):
+    from netem.trace import ReplayLink
+
+    path = trace_path(replay_dir, name)
+    if not path.exists():
+        raise FileNotFoundError(f"--replay-links: expected a recorded trace {str(path)!r}, got no file")
+    return ReplayLink.from_file(path, name=name)
+
+
+def agent_uplink(scn, agent_id: str, replay_dir=None):
+    """The agent's uplink ``<agent>/up`` from the scenario's ``links:`` (None without one), or
+    the recorded trace of an earlier run when ``replay_dir`` is given."""
     if scn.links is None:
         return None
+    if replay_dir is not None:
+        return _replay(replay_dir, f"{agent_id}/up")
     from netem.link import links_for_agent
 
     return links_for_agent(scn.links, agent_id, scn.cfg.seed)[0]
 
 
-def coordinator_downlinks(scn) -> dict[str, Link]:
+def coordinator_downlinks(scn, replay_dir=None) -> dict:
     """The coordinator's downlinks ``<agent>/down`` for every agent (empty without ``links:``)."""
     if scn.links is None:
         return {}
+    if replay_dir is not None:
+        return {a.id: _replay(replay_dir, f"{a.id}/down") for a in scn.agents}
     from netem.link import links_for_agent
 
     return {a.id: links_for_agent(scn.links, a.id, scn.cfg.seed)[1] for a in scn.agents}
+
+
+def save_traces(directory, senders) -> None:
+    from netem.trace import save_trace
+
+    for snd in senders:
+        if snd is not None:
+            save_trace(trace_path(directory, snd.name), snd.link)
 
 
 class LockstepSender:
