@@ -29,7 +29,7 @@ from cmda.transport import InprocTransport, Transport
 class AgentNode(NodeBase):
     def __init__(self, scn: Scenario, agent_id: str, transport: Transport, run_id: str, *, adapt: bool = True,
                  steps: int | None = None, clock: str = "lockstep", time_scale: float = 1.0,
-                 uplink: Any = None):
+                 uplink: Any = None, state_file: Path | None = None):
         super().__init__(run_id, agent_id)
         self.scn, self.tr = scn, transport
         spec = scn.agent(agent_id)
@@ -41,6 +41,8 @@ class AgentNode(NodeBase):
         self.steps = steps if steps is not None else scn.cfg.steps
         self.clock, self.time_scale = clock, time_scale
         self.state: AgentState = initial_state(spec.x0, spec.model.m, spec.features.q)
+        self.state_file = Path(state_file) if state_file else None
+        self.resumed_from: int | None = None
         self.plan: buf.Plan | None = None
         self.last_u_m = np.zeros(spec.model.m)
         self.last_sel: buf.Selection | None = None
@@ -93,6 +95,33 @@ class AgentNode(NodeBase):
             self.inbox.put(("__coordinator_lost__", b""))
 
     # ----------------------------------------------------------------- protocol
+
+    def resume(self) -> bool:
+        """Restore ``(step, x, K)`` from the state file of an earlier incarnation, if there is one."""
+        if self.state_file is None or not self.state_file.exists():
+            return False
+        with np.load(self.state_file) as z:
+            K, x, step = z["K"], z["x"], int(z["step"])
+            last_u_m = z["last_u_m"]
+        if K.shape != self.state.K.shape or x.shape != self.state.x.shape:
+            raise ValueError(f"{self.state_file}: expected K {self.state.K.shape} and x {self.state.x.shape}, "
+                             f"got K {K.shape} and x {x.shape}")
+        self.state = AgentState(step, x, K)
+        self.last_u_m = last_u_m
+        self.resumed_from = step
+        self.log("info", f"resumed at step {step} with the learned weights of {self.state_file}")
+        return True
+
+    def _persist(self) -> None:
+        if self.state_file is None:
+            return
+        import io
+
+        from cmda.node import atomic_write_bytes
+
+        b = io.BytesIO()
+        np.savez(b, step=self.state.step, x=self.state.x, K=self.state.K, last_u_m=self.last_u_m)
+        atomic_write_bytes(self.state_file, b.getvalue())
 
     def start(self) -> None:
         self.tr.declare_token(keys.alive(self.run_id, "agent", self.sender))
@@ -196,6 +225,7 @@ class AgentNode(NodeBase):
         self.state, out = step(self.params, s0, sel.u_m, sel.apply_adaptive)
         self.last_sel, self.last_u_m = sel, np.asarray(sel.u_m, float)
         self._record(s0, out, sel)
+        self._persist()
         if self.state.step >= self.steps:
             self._finish()
         elif self.clock != "realtime":
@@ -333,7 +363,7 @@ class AgentNode(NodeBase):
         r = self.rec
         T = len(r["u"])
         out = {k: np.asarray(v, dtype=float) for k, v in r.items()}
-        out["t"] = np.arange(T + 1) * self.scn.dt
+        out["t"] = (np.arange(T + 1) + (self.resumed_from or 0)) * self.scn.dt
         out["source"] = np.asarray(r["source"], dtype=np.int8)
         out["saturated"] = np.asarray(r["saturated"], dtype=bool)
         return out
@@ -343,7 +373,7 @@ class AgentNode(NodeBase):
                 "commands_missed": self.commands_missed, "plan_steps": self.plan_steps,
                 "fallback_steps": self.fallback_steps, "saturated_steps": self.saturated_steps,
                 "decode_errors": self.decode_errors, "round_trip_ms": percentiles(self.rtt_ms),
-                "coordinator_lost": self.coordinator_lost, "events": self.events,
+                "coordinator_lost": self.coordinator_lost, "resumed_from": self.resumed_from, "events": self.events,
                 "links": {"up": self.uplink.counters()} if self.uplink is not None else {}}
 
     def save(self, directory: Path) -> None:

@@ -297,7 +297,12 @@ def cmd_agent(args: argparse.Namespace) -> int:
         except FileNotFoundError as exc:
             raise CliError(str(exc)) from None
         node = AgentNode(scn, args.id, tr, run_id, adapt=not args.no_adapt, steps=args.steps, clock=args.clock,
-                         time_scale=args.time_scale, uplink=uplink)
+                         time_scale=args.time_scale, uplink=uplink, state_file=args.state_file)
+        try:
+            if node.resume():
+                print(f"agent {args.id}: resumed at step {node.resumed_from} (learned weights restored)", flush=True)
+        except (ValueError, OSError, KeyError) as exc:
+            raise CliError(f"--state-file: {exc}") from None
         # wait for the coordinator's liveliness token before starting (agents may start first)
         seen = threading.Event()
         tr.watch_liveliness(keys.all_alive(run_id, "coordinator"), lambda k, alive: alive and seen.set())
@@ -396,6 +401,8 @@ def parser() -> argparse.ArgumentParser:
     ag.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
     ag.add_argument("--time-scale", type=float, default=1.0)
     ag.add_argument("--wait", type=float, default=120.0, help="seconds to wait for the coordinator")
+    ag.add_argument("--state-file", metavar="FILE.npz",
+                    help="persist (step, x, K) after every step and resume from it after a restart")
     ag.set_defaults(fn=cmd_agent)
 
     d = sub.add_parser("dashboard", help="attach the Rerun dashboard to a running deployment")

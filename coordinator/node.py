@@ -36,6 +36,7 @@ class _Served:
         self.lost = False
         self.last_seen = 0.0
         self.last_step = -1
+        self.last_seq = 0
         self.steps: list[int] = []
         self.x_ref: list[np.ndarray] = []
         self.u_ref: list[np.ndarray] = []
@@ -155,6 +156,12 @@ class CoordinatorNode(NodeBase):
                 link.finish(obs.header.step * self.scn.dt)
             return
         step = obs.header.step
+        restarted = obs.header.seq < s.last_seq  # a new incarnation of the agent (sequence restarted)
+        s.last_seq = obs.header.seq
+        if restarted and s.joined:
+            self.event("info", f"agent {aid} restarted; resuming at step {step}")
+            s.last_step = min(s.last_step, step - 1)
+            s.lost = False
         if step <= s.last_step:
             return  # duplicate or stale
         if not s.joined:
@@ -265,3 +272,7 @@ class CoordinatorNode(NodeBase):
 
     def save(self, directory: Path) -> None:
         save_record(directory / "coordinator", self.arrays(), self.counters())
+        if self.downlinks:
+            from netem.runtime import save_traces
+
+            save_traces(directory, list(self.downlinks.values()))
