@@ -8,8 +8,8 @@ The messages are the ones a wing-rock agent exchanges every step: an ``Observati
 ``x_plan`` 21x2). Every method has to give back the same dataclass with float64 arrays (the
 json and msgpack decoders rebuild the arrays with ``np.asarray``), and the round trip is
 checked before timing. Times are the best of ``--repeat`` runs of ``--number`` iterations
-(µs per message); the machine is shared and noisy, so the ratios against json measured in
-the same process are what to compare between machines, not the absolute times.
+(µs per message, process CPU time); the machine is shared and noisy, so the ratios against json
+measured in the same process are what to compare between machines, not the absolute times.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import os
 import pickle
 import platform
 import sys
+import time
 import timeit
 from pathlib import Path
 from typing import Any, Callable
@@ -112,7 +113,8 @@ def same(a: Any, b: Any) -> bool:
 
 
 def best_us(fn: Callable[[], Any], number: int, repeat: int) -> float:
-    return min(timeit.repeat(fn, number=number, repeat=repeat)) / number * 1e6
+    """Best of ``repeat`` runs, in process CPU time (time spent preempted by other tenants is not counted)."""
+    return min(timeit.repeat(fn, number=number, repeat=repeat, timer=time.process_time)) / number * 1e6
 
 
 def machine() -> dict[str, Any]:
@@ -159,6 +161,7 @@ def main(argv: list[str] | None = None) -> int:
 
     result = {"date": dt.datetime.now().astimezone().isoformat(timespec="seconds"), "machine": machine(),
               "horizon": args.horizon, "number": args.number, "repeat": args.repeat,
+              "timer": "time.process_time, best of repeat", "loadavg": os.getloadavg(),
               "skipped": [] if msgpack is not None else ["msgpack (not installed)"], "rows": rows}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")

@@ -253,7 +253,9 @@ def cmd_coordinator(args: argparse.Namespace) -> int:
         scn = _with_seed(scn, args.seed)
     run_id = _run_id(args.run_id or scn.name)
     stop = _stop_event()
-    tr = _transport("coordinator", args, listen_default=None if args.connect else [DEFAULT_ENDPOINT])
+    # by hand, the coordinator listens on tcp/127.0.0.1:7447 unless told where (or given a config)
+    tr = _transport("coordinator", args,
+                    listen_default=None if (args.connect or args.zenoh_config) else [DEFAULT_ENDPOINT])
     try:
         from netem.runtime import coordinator_downlinks
 

@@ -5,14 +5,17 @@ little-endian: ``int`` -> i64, ``float`` -> f64, ``bool`` -> u8, ``str`` -> u16 
 ``ndarray`` -> u8 ndim, ndim x u32 dims, f64 data, ``bytes`` -> u32 length + raw bytes, and the
 nested ``Header`` inline.
 
-Chosen by measurement (benchmarks/codec.py): fixed-layout struct packing is several times
-faster than JSON or msgpack for these small numeric messages and carries no schema ambiguity.
-Anything that does not decode raises :class:`DecodeError` (callers drop and count it).
+Chosen by measurement (benchmarks/codec.py, docs/protocol.md): it is the smallest on the wire
+(0.4x JSON), as fast as JSON for an observation and about 3x faster for a command, exact for
+floats including NaN, safe on untrusted bytes (unlike pickle, which is a little faster) and
+simple to implement in any language. Anything that does not decode raises
+:class:`DecodeError` (callers drop and count it).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import struct
 import typing
 
@@ -62,7 +65,7 @@ def _enc(obj: object, parts: list[bytes]) -> None:
             parts.append(_U32.pack(len(v)))
             parts.append(bytes(v))
         elif kind == "a":
-            a = np.ascontiguousarray(v, dtype="<f8")
+            a = np.asarray(v, dtype="<f8")  # tobytes() is C order; keeps 0-d arrays 0-d
             parts.append(_U8.pack(a.ndim))
             parts.append(struct.pack(f"<{a.ndim}I", *a.shape))
             parts.append(a.tobytes())
@@ -112,7 +115,7 @@ def _dec(cls: type, buf: memoryview, off: int) -> tuple[object, int]:
                 raise DecodeError(f"array rank: expected <= 4, got {nd}")
             shape = struct.unpack_from(f"<{nd}I", buf, off)
             off += 4 * nd
-            count = int(np.prod(shape)) if nd else 1
+            count = math.prod(shape)
             end = off + 8 * count
             if end > len(buf):
                 raise DecodeError("truncated array")

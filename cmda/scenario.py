@@ -280,6 +280,8 @@ def as_matrix(value: Any, rows: int, cols: int, path: str, source: str, *, squar
         a = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
         raise ScenarioError(source, path, f"expected a {rows}x{cols} matrix of numbers, got {value!r}") from None
+    if not np.all(np.isfinite(a)):
+        raise ScenarioError(source, path, "expected finite numbers, got inf/nan")
     if square_shortcuts and rows == cols:
         if a.ndim == 0:
             return float(a) * np.eye(rows)
@@ -323,14 +325,24 @@ def check_psd(a: np.ndarray, path: str, source: str, *, strict: bool) -> None:
         raise ScenarioError(source, path, f"expected positive semi-definite, got smallest eigenvalue {lam:g}")
 
 
+def _rect(value: Any, path: str, source: str) -> np.ndarray:
+    try:
+        a = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ScenarioError(source, path, "expected a rectangular matrix (rows of equal length), got ragged rows") from None
+    if not np.all(np.isfinite(a)):
+        raise ScenarioError(source, path, "expected finite numbers, got inf/nan")
+    return a
+
+
 def _build_model(cfg: Any, dt: float, path: str, source: str) -> M.Model:
     try:
         if isinstance(cfg, LinearModelCfg):
-            A = np.asarray(cfg.A, dtype=float)
+            A = _rect(cfg.A, f"{path}.A", source)
             if A.ndim != 2 or A.shape[0] != A.shape[1]:
                 raise ScenarioError(source, f"{path}.A", f"expected a square matrix, got {_shape(A)}")
             d = A.shape[0]
-            B = np.asarray(cfg.B, dtype=float)
+            B = _rect(cfg.B, f"{path}.B", source)
             if B.ndim != 2 or B.shape[0] != d:
                 raise ScenarioError(source, f"{path}.B", f"expected {d}xm, got {_shape(B)}")
             return M.linear_model(A, B, dt)
@@ -361,21 +373,36 @@ def _build_features(cfg: Any, d: int, X: Box, path: str, source: str) -> M.Featu
     raise ScenarioError(source, path, f"expected features, got {cfg!r}")  # pragma: no cover
 
 
-def _loc(loc: tuple[Any, ...]) -> str:
+def _loc(loc: tuple[Any, ...], data: Any = None) -> str:
+    """A YAML path from a pydantic ``loc``: keep the parts that index into the input data.
+
+    Pydantic inserts union-member names (``float``, ``list[float]``) and discriminator tags
+    (``linear``) that are not keys of the file; walking the input alongside drops exactly those.
+    """
     out = ""
+    node = data
     for part in loc:
-        if isinstance(part, int):
+        if isinstance(part, int) and isinstance(node, list) and 0 <= part < len(node):
             out += f"[{part}]"
-        elif part in ("linear", "cstr", "plugin", "sin_t", "wingrock", "given", "auto", "none") or "[" in str(part):
-            continue  # discriminated-union tags are not YAML keys
-        else:
-            out += ("." if out else "") + str(part)
+            node = node[part]
+        elif isinstance(part, str) and isinstance(node, dict) and part in node:
+            out += ("." if out else "") + part
+            node = node[part]
+        elif isinstance(part, str) and isinstance(node, dict) and part in [v for v in node.values() if isinstance(v, str)]:
+            continue  # a discriminated-union tag (the value of kind/mode/model), not a key
+        elif data is None and isinstance(part, str):
+            out += ("." if out else "") + part
+        elif isinstance(part, str) and isinstance(node, dict) and not any(c in part for c in "[]()',"):
+            # a key that is missing or unknown: still name it, it is where the problem is
+            if part not in ("float", "int", "str", "bool", "none", "function-after", "function-before"):
+                out += ("." if out else "") + part
+                node = None
     return out
 
 
-def _pydantic_error(source: str, err: ValidationError) -> ScenarioError:
+def _pydantic_error(source: str, err: ValidationError, data: Any = None) -> ScenarioError:
     e = err.errors()[0]
-    path = _loc(tuple(e.get("loc", ())))
+    path = _loc(tuple(e.get("loc", ())), data)
     typ = e.get("type", "")
     got = e.get("input")
     if typ == "extra_forbidden":
@@ -394,7 +421,7 @@ def parse_scenario(data: Any, source: str = "<scenario>") -> Scenario:
     try:
         cfg = ScenarioCfg.model_validate(data)
     except ValidationError as err:
-        raise _pydantic_error(source, err) from None
+        raise _pydantic_error(source, err, data) from None
     links = None
     if cfg.links is not None:
         if LinksConfig is None:  # pragma: no cover
@@ -402,7 +429,7 @@ def parse_scenario(data: Any, source: str = "<scenario>") -> Scenario:
         try:
             links = LinksConfig.model_validate(cfg.links)
         except ValidationError as err:
-            e = _pydantic_error(source, err)
+            e = _pydantic_error(source, err, cfg.links)
             raise ScenarioError(source, "links." + e.path if e.path else "links", e.message) from None
         except ValueError as err:
             raise ScenarioError(source, "links", str(err)) from None

@@ -130,11 +130,12 @@ def zenoh_config(*, listen: list[str] | None = None, connect: list[str] | None =
     import zenoh
 
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
-    user = set()
-    if config_file:
-        text = open(config_file).read()
-        for k in ("mode", "scouting", "listen", "connect", "transport"):
-            if k in text:
+    user: set[str] = set()
+    if config_file:  # what the user's file sets: compare its values with zenoh's defaults
+        default = zenoh.Config()
+        for k, key in (("mode", "mode"), ("scouting", "scouting/multicast/enabled"), ("listen", "listen/endpoints"),
+                       ("connect", "connect/endpoints"), ("transport", "transport/link/tx/lease")):
+            if conf.get_json(key) != default.get_json(key):
                 user.add(k)
     if "mode" not in user:
         conf.insert_json5("mode", json.dumps(mode))

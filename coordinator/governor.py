@@ -116,7 +116,7 @@ def _solve_nonlinear(model: Model, x0, x_e, u_e, N, Q, R, Xr: Box, Ur: Box):
     w = ca.vertcat(ca.vec(X), ca.vec(U))
     nlp = {"x": w, "f": J, "g": ca.vertcat(*g)}
     opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.max_iter": 3000,
-            "ipopt.tol": 1e-10, "ipopt.constr_viol_tol": 1e-9}
+            "ipopt.tol": 1e-10, "ipopt.constr_viol_tol": 1e-9, "show_eval_warnings": False}
     S = ca.nlpsol("governor", "ipopt", nlp, opts)
     lbx = np.concatenate([np.tile(Xr.lo, N), np.full(d, -np.inf), np.tile(Ur.lo, N)])
     ubx = np.concatenate([np.tile(Xr.hi, N), np.full(d, np.inf), np.tile(Ur.hi, N)])
@@ -162,6 +162,8 @@ def solve_governor(model: Model, x0: np.ndarray, x_e: np.ndarray, u_e: np.ndarra
 
 def shortest_feasible_horizon(model, x0, x_e, u_e, Q, R, X_r, U_r, lo: int, hi: int) -> int | None:
     """Smallest feasible N in [lo, hi] (doubling, then bisection), or None."""
+    if lo > hi:
+        return None
     feasible = lambda n: _attempt(model, x0, x_e, u_e, n, Q, R, X_r, U_r)[0] is not None  # noqa: E731
     n, last_bad = lo, lo - 1
     while not feasible(n):

@@ -4,6 +4,8 @@
     s.t. x_0 = x_t,  x_{i+1} = F(x_i, u_i),  u_i + u^a_t in U
 
 No state or terminal constraint. References beyond the governor horizon are ``(x_e, u_e)``.
+IPOPT trial points where the model is not finite (the CSTR's ``exp(theta3/z)`` for ``z <= 0``)
+are rejected by its line search; CasADi's per-evaluation warnings about them are silenced.
 
 * :class:`LinearTrackingMPC`: condensed QP, OSQP set up once (fixed sparsity); every step only
   ``q``, ``l`` and ``u`` change; OSQP warm-starts from the previous solution.
@@ -110,6 +112,8 @@ class LinearTrackingMPC(_Base):
         t0 = time.perf_counter()
         N, d, m = self.N, self.model.d, self.model.m
         xr, ur = self.ref.window(t, N)
+        xr = xr.copy()
+        xr[N] = self.ref.x_e  # terminal cost beta ||x_N - x_e||_Qf (paper: c_f = beta x'Qf x about x_e)
         Xr = xr[1:].reshape(-1)
         Ur = ur.reshape(-1)
         q = 2 * (self._SuTQ @ (self.Sx @ x - Xr) - self.Rbar @ Ur)
@@ -152,7 +156,8 @@ class NonlinearTrackingMPC(_Base):
         # stage i = 0 term ||x_t - x^r_t||_Q is a constant and is left out
         w = ca.vertcat(ca.vec(X), ca.vec(Uv))
         opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.max_iter": max_iter,
-                "ipopt.tol": 1e-9, "ipopt.warm_start_init_point": "yes", "expand": True}
+                "ipopt.tol": 1e-9, "ipopt.warm_start_init_point": "yes", "expand": True,
+                "show_eval_warnings": False}
         self._S = ca.nlpsol("mpc", "ipopt", {"x": w, "f": J, "g": ca.vertcat(*g), "p": P}, opts)
         self._nw = int(w.shape[0])
         self._ng = (N + 1) * d

@@ -88,7 +88,7 @@ def check_plan(model, res: MPC.MpcResult, x, U: Box, u_a, N, tol=1e-6):
 
 @pytest.mark.parametrize("t, dx, u_a", [
     (85, np.array([4.0, -3.0]), np.array([0.0])),    # t + N >= N_gov: x^r_{t+N} = x_e
-    (90, np.array([-6.0, 5.0]), np.array([58.0])),   # upper bound u^m <= 2 active
+    (90, np.array([-6.0, 5.0]), np.array([-58.0])),  # lower bound u^m >= -2 active
     (120, np.array([10.0, 10.0]), np.array([-55.0])),  # beyond the reference, lower bound active
 ])
 def test_linear_mpc_matches_independent_solution_late(wr, t, dx, u_a):
@@ -105,9 +105,6 @@ def test_linear_mpc_matches_independent_solution_late(wr, t, dx, u_a):
         assert np.any(np.isclose(res.u_plan + u_a, U_WR.hi)) or np.any(np.isclose(res.u_plan + u_a, U_WR.lo))
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: LinearTrackingMPC weights the terminal state against x^r_{t+N} "
-                   "(self.Sx/Xr includes the reference at t+N), the docstring, the paper and "
-                   "NonlinearTrackingMPC use beta ||x_N - x_e||_Qf^2")
 def test_linear_mpc_matches_independent_solution_early(wr):
     model, ref, P = wr
     x = ref.x_at(0)

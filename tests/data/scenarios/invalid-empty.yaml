@@ -1,0 +1,1 @@
+# expect: expected a mapping at the top level, got NoneType

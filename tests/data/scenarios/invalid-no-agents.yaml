@@ -1,0 +1,18 @@
+# expect: agents: expected list should have at least 1 item
+name: wr-test
+dt: 0.05
+steps: 20
+model:
+  kind: linear
+  A: [[1.0, 0.05], [0.0, 1.0]]
+  B: [[0.0], [0.05]]
+features: {kind: wingrock, threshold: auto, threshold_fraction: 0.1, input_scale: 0.017453292519943295, output_scale: 57.29577951308232}
+constraints:
+  x: {lo: [-30.0, -15.0], hi: [30.0, 15.0]}
+  u: {lo: [-60.0], hi: [60.0]}
+equilibrium: {x: [0.0, 0.0], u: [0.0]}
+governor: {horizon: 100, Q: 1.0, R: 0.1}
+tightening: {mode: none}
+mpc: {horizon: 20, Q: 1.0, R: 0.1, Qf: lqr, beta: 1.0}
+adaptation: {Gamma: 1.5, epsilon: 1.0}
+agents: []
