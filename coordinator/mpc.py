@@ -1,9 +1,13 @@
 """Tracking MPC (paper eq. ``MPC``) on the nominal model.
 
-    min  sum_{i<N} ||x_i - x^r_{t+i}||_Q^2 + ||u_i - u^r_{t+i}||_R^2 + beta ||x_N - x_e||_{Qf}^2
+    min  sum_{i<N} ||x_i - x^r_{t+i}||_Q^2 + ||u_i - u^r_{t+i}||_R^2 + beta ||x_N - x^r_{t+N}||_{Qf}^2
     s.t. x_0 = x_t,  x_{i+1} = F(x_i, u_i),  u_i + u^a_t in U
 
 No state or terminal constraint. References beyond the governor horizon are ``(x_e, u_e)``.
+The terminal cost is taken about ``x^r_{t+N}``, which is ``x_e`` whenever ``t + N >= N_gov``:
+always in the paper's setting of equal horizons, which its proofs use (``x^r_{t+N} = 0``); with a
+longer governor horizon it keeps the terminal cost consistent with the reference
+(docs/reproduction.md, "terminal cost").
 IPOPT trial points where the model is not finite (the CSTR's ``exp(theta3/z)`` for ``z <= 0``)
 are rejected by its line search; CasADi's per-evaluation warnings about them are silenced.
 
@@ -112,8 +116,6 @@ class LinearTrackingMPC(_Base):
         t0 = time.perf_counter()
         N, d, m = self.N, self.model.d, self.model.m
         xr, ur = self.ref.window(t, N)
-        xr = xr.copy()
-        xr[N] = self.ref.x_e  # terminal cost beta ||x_N - x_e||_Qf (paper: c_f = beta x'Qf x about x_e)
         Xr = xr[1:].reshape(-1)
         Ur = ur.reshape(-1)
         q = 2 * (self._SuTQ @ (self.Sx @ x - Xr) - self.Rbar @ Ur)
@@ -151,12 +153,12 @@ class NonlinearTrackingMPC(_Base):
             if i + 1 < N:
                 dx = X[:, i + 1] - XR[:, i]
                 J += ca.mtimes([dx.T, Q, dx])
-        dN = X[:, N] - ref.x_e
+        dN = X[:, N] - XR[:, N - 1]  # x^r_{t+N}
         J += ca.mtimes([dN.T, self.Qf, dN])
         # stage i = 0 term ||x_t - x^r_t||_Q is a constant and is left out
         w = ca.vertcat(ca.vec(X), ca.vec(Uv))
         opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.max_iter": max_iter,
-                "ipopt.tol": 1e-9, "ipopt.warm_start_init_point": "yes", "expand": True,
+                "ipopt.tol": 1e-9, "expand": True,
                 "show_eval_warnings": False}
         self._S = ca.nlpsol("mpc", "ipopt", {"x": w, "f": J, "g": ca.vertcat(*g), "p": P}, opts)
         self._nw = int(w.shape[0])
@@ -174,7 +176,7 @@ class NonlinearTrackingMPC(_Base):
         ubx = np.concatenate([np.full((N + 1) * d, np.inf), np.tile(self.U.hi - u_a, N)])
         cold = np.concatenate([xr.reshape(-1), np.clip(ur, self.U.lo - u_a, self.U.hi - u_a).reshape(-1)])
         cold[:d] = x
-        attempts = [(cold, {})] if self._w0 is None else [(self._w0.copy(), {"lam_g0": self._lam_g, "lam_x0": self._lam_x}),
+        attempts = [(cold, {})] if self._w0 is None else [(self._w0.copy(), {}),
                                                          (cold, {})]
         status, z, st = "not solved", None, {}
         for w0, args in attempts:  # warm start first; a failed warm start is retried from the reference

@@ -2,7 +2,7 @@
 
 The reference solution is computed independently: the objective of the module docstring,
 
-    sum_{i<N} ||x_i - x^r_{t+i}||_Q^2 + ||u_i - u^r_{t+i}||_R^2 + beta ||x_N - x_e||_{Qf}^2,
+    sum_{i<N} ||x_i - x^r_{t+i}||_Q^2 + ||u_i - u^r_{t+i}||_R^2 + beta ||x_N - x^r_{t+N}||_{Qf}^2,
 
 is evaluated by forward simulation and minimised exactly under the input bounds ``U - u^a``
 (see :func:`reference_solution`).
@@ -56,7 +56,7 @@ def reference_solution(model, ref, N, Q, R, Qf, beta, U, x, t, u_a):
             dx, du = xi - xr[i], u[i] - ur[i]
             J += dx @ Q @ dx + du @ R @ du
             xi = model.step(xi, u[i])
-        dN = xi - ref.x_e
+        dN = xi - xr[N]  # x^r_{t+N} (x_e once t + N >= N_gov)
         return J + beta * dN @ Qf @ dN
 
     n = N * model.m
