@@ -46,6 +46,7 @@ import rerun.blueprint as rrb
 
 from cmda import codec, keys
 from cmda import messages as msg
+from cmda.transport import free_port
 
 MODES = ("save", "serve", "spawn", "none")
 SOURCE_LABEL = "source (0 fresh, 1 plan, 2 fallback)"
@@ -57,10 +58,17 @@ _PALETTE = np.array([[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40
 _SAFE = re.compile(r"[^A-Za-z0-9_\-]")
 
 
+_SAFE_CACHE: dict[str, str] = {}
+
+
 def _safe(name: str) -> str:
     """An entity-path chunk from a free string of a payload (no ``/``, no injection)."""
-    s = _SAFE.sub("_", str(name))[:64]
-    return s or "_"
+    s = _SAFE_CACHE.get(name)
+    if s is None:
+        s = _SAFE.sub("_", str(name))[:64] or "_"
+        if len(_SAFE_CACHE) < 4096:
+            _SAFE_CACHE[name] = s
+    return s
 
 
 def _colors(n: int, *, tint: float = 0.0) -> list[list[int]]:
@@ -79,6 +87,21 @@ def _lo_hi(lo: np.ndarray, hi: np.ndarray, prefix: str) -> tuple[np.ndarray, lis
     return vec, names, [*il.tolist(), *ih.tolist()]
 
 
+try:  # loaded here, not in the forked child (dlopen after fork is not safe with threads)
+    import ctypes
+
+    _LIBC: Any = ctypes.CDLL("libc.so.6", use_errno=True)
+except OSError:  # pragma: no cover - not glibc
+    _LIBC = None
+
+
+def _die_with_parent(parent: int) -> None:  # runs in the web viewer's child between fork and exec
+    if _LIBC is not None:
+        _LIBC.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG: SIGTERM when the forking thread dies
+    if os.getppid() != parent:  # the dashboard died before prctl: no signal will come
+        os._exit(1)
+
+
 def real_rerun_binary() -> str:
     """The real viewer/CLI binary (the venv's ``rerun`` console script is a Python shim)."""
     try:
@@ -93,12 +116,6 @@ def real_rerun_binary() -> str:
     if found is None:  # pragma: no cover
         raise FileNotFoundError("no rerun binary: install rerun-sdk (it ships rerun_cli)")
     return found
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _wait_port(host: str, port: int, timeout: float, proc: subprocess.Popen | None = None) -> bool:
@@ -170,6 +187,7 @@ def build_blueprint(agent_ids: Iterable[str]) -> rrb.Blueprint:
 @dataclass
 class _AgentState:
     dims: dict[str, int] | None = None
+    shapes: tuple = ()
     info: msg.AgentInfo | None = None
     design: msg.DesignInfo | None = None
     rows: list[msg.AgentTelemetry] = field(default_factory=list)
@@ -187,11 +205,15 @@ _SCALARS = (("weight_error", "weight_error"), ("lyapunov", "V_a"), ("source", "s
 
 
 class Dashboard:
-    """Decodes telemetry samples and logs them to one Rerun recording (see the module doc)."""
+    """Decodes telemetry samples and logs them to one Rerun recording (see the module doc).
+
+    Not thread-safe: call :meth:`handle`, :meth:`flush` and :meth:`close` from one thread
+    (:func:`run_dashboard` does; the in-process runner calls ``handle`` from its pump loop).
+    """
 
     def __init__(self, run_id: str, *, mode: str = "save", rrd_path: str | None = None,
                  grpc_port: int | None = None, web_port: int | None = None, application_id: str = "cmda",
-                 agent_ids: Sequence[str] = (), flush_every: int = 64, max_latency_s: float = 0.5,
+                 agent_ids: Sequence[str] = (), flush_every: int = 256, max_latency_s: float = 0.5,
                  bind_ip: str = "127.0.0.1", web_viewer: bool = True, quiet: bool = False):
         if mode not in MODES:
             raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
@@ -230,11 +252,21 @@ class Dashboard:
             self._say(f"no DISPLAY/WAYLAND_DISPLAY: cannot spawn the native viewer; saving to {rrd_path} "
                       f"instead (replay it with `rerun {rrd_path}`, or use --viewer serve)")
             mode = self.mode = "save"
+        try:
+            self._open_sinks(mode, rrd_path, grpc_port, web_port, bind_ip, web_viewer, bp)
+        except BaseException:
+            self.rec.disconnect()
+            raise
+        self.blueprints_sent = 1
+
+    def _open_sinks(self, mode: str, rrd_path: str | None, grpc_port: int | None, web_port: int | None,
+                    bind_ip: str, web_viewer: bool, bp: rrb.Blueprint) -> None:
+        assert self.rec is not None
         if mode == "save":
-            self.rrd_path = rrd_path or f"{run_id}.rrd"
+            self.rrd_path = rrd_path or f"{self.run_id}.rrd"
             self.rec.set_sinks(rr.FileSink(self.rrd_path), default_blueprint=bp)
         elif mode == "serve":
-            port = grpc_port or _free_port()
+            port = grpc_port or free_port()
             sink = rr.GrpcServerSink(bind_ip=bind_ip, port=port)
             sinks: list[Any] = [sink]
             if rrd_path:
@@ -243,7 +275,7 @@ class Dashboard:
             self.rec.set_sinks(*sinks, default_blueprint=bp)
             self.grpc_url = sink.uri
             if web_viewer:
-                self._start_web_viewer(bind_ip, web_port or _free_port())
+                self._start_web_viewer(bind_ip, web_port or free_port())
         elif mode == "spawn":
             port = grpc_port or 9876
             self.rec.spawn(port=port, connect=False)
@@ -253,7 +285,6 @@ class Dashboard:
                 self.rrd_path = rrd_path
                 sinks.append(rr.FileSink(rrd_path))
             self.rec.set_sinks(*sinks, default_blueprint=bp)
-        self.blueprints_sent = 1
 
     # ----------------------------------------------------------------- setup helpers
 
@@ -265,15 +296,19 @@ class Dashboard:
         assert self.grpc_url is not None
         cmd = [real_rerun_binary(), "--serve-web", "--bind", bind_ip, "--web-viewer-port", str(web_port),
                self.grpc_url]
+        parent = os.getpid()
+        # own process group (stopped with killpg), and it dies with the dashboard even on SIGKILL
         self._viewer = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                        stderr=subprocess.DEVNULL, start_new_session=True)
+                                        stderr=subprocess.DEVNULL, start_new_session=True,
+                                        preexec_fn=lambda: _die_with_parent(parent))
         host = "127.0.0.1" if bind_ip in ("0.0.0.0", "::") else bind_ip
         if not _wait_port(host, web_port, 20.0, self._viewer):
             rc = self._viewer.poll()
             self._stop_viewer()
             raise RuntimeError(f"the rerun web viewer did not come up on {host}:{web_port} (rc={rc}): {cmd}")
         self.viewer_url = f"http://{host}:{web_port}/?url={urllib.parse.quote(self.grpc_url, safe='')}"
-        print(f"dashboard: web viewer at {self.viewer_url}", flush=True)
+        if not self.quiet:
+            print(f"dashboard: web viewer at {self.viewer_url}", flush=True)
 
     def _stop_viewer(self) -> None:
         p, self._viewer = self._viewer, None
@@ -298,6 +333,9 @@ class Dashboard:
     def handle(self, key: str, payload: bytes) -> None:
         """Decode one telemetry sample and buffer/log it. Never raises (bad input -> ``dropped``)."""
         self.received += 1
+        if self._closed:
+            self.ignored += 1
+            return
         try:
             m = codec.decode(payload)
         except Exception as exc:  # noqa: BLE001 - DecodeError and anything a hostile payload triggers
@@ -335,7 +373,11 @@ class Dashboard:
             return
         self._closed = True
         try:
-            self.flush()
+            try:
+                self.flush()
+            except Exception as exc:  # noqa: BLE001 - still close the sinks so the file gets its footer
+                self.last_error = f"flush: {type(exc).__name__}: {exc}"
+                self._say(self.last_error)
             if self.rec is not None:
                 try:
                     self.rec.flush(timeout_sec=10.0)
@@ -408,12 +450,13 @@ class Dashboard:
     def _on_agent(self, m: msg.AgentTelemetry) -> None:
         a = _safe(m.header.sender)
         st = self._agent(a)
-        dims = {f: int(np.size(getattr(m, f))) for f in _VECTORS}
+        shapes = tuple(getattr(m, f).shape for f in _VECTORS)
         if st.dims is None:
-            st.dims = dims
+            st.shapes = shapes
+            st.dims = {f: int(np.prod(sh)) for f, sh in zip(_VECTORS, shapes)}
             self._style_agent(a, st)
-        elif dims != st.dims:
-            raise ValueError(f"agent {a}: vector sizes changed from {st.dims} to {dims}")
+        elif shapes != st.shapes:
+            raise ValueError(f"agent {a}: vector shapes changed from {st.shapes} to {shapes}")
         self._count("agent")
         self._buffer(st.rows, m, lambda: self._flush_agent(a))
 
@@ -677,7 +720,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="FILE.rrd", help="the .rrd to write (default <run-id>.rrd for save/spawn)")
     p.add_argument("--grpc-port", type=int, help="serve/spawn: gRPC port (default: a free one / 9876)")
     p.add_argument("--web-port", type=int, help="serve: web viewer port (default: a free one)")
-    p.add_argument("--flush-every", type=int, default=64, help="rows buffered per entity before send_columns")
+    p.add_argument("--flush-every", type=int, default=256, help="rows buffered per entity before send_columns")
+    p.add_argument("--ready-file", metavar="FILE", help="create FILE once subscribed (for launchers)")
     return p
 
 
@@ -688,6 +732,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: object) -> None:
+        if stop.is_set():  # a second signal while closing: leave at once (the .rrd has no footer then)
+            os._exit(128 + signum)
         stop.set()
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -698,6 +744,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     def ready(d: Dashboard) -> None:
         where = d.viewer_url or d.rrd_path or d.grpc_url or "nowhere (mode none)"
         print(f"dashboard: ready run={args.run_id} mode={d.mode} -> {where}", flush=True)
+        if args.ready_file:
+            with open(args.ready_file, "w") as f:
+                f.write(f"{where}\n")
 
     try:
         dash = run_dashboard(args.run_id, transport=transport, mode=args.viewer, rrd_path=args.out, stop=stop,

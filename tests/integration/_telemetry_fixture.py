@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import os
 import sys
 import time
 
@@ -96,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--period", type=float, default=0.0, help="sleep between steps [s]")
     p.add_argument("--wait-peer", type=float, default=10.0, help="wait for a Zenoh peer at most this long [s]")
     p.add_argument("--settle", type=float, default=0.3, help="sleep after the peer appeared [s]")
-    p.add_argument("--wait-stdin", action="store_true", help="wait for a line on stdin before publishing")
+    p.add_argument("--go-file", metavar="PATH", help="wait (at most 60 s) until PATH exists before publishing")
     p.add_argument("--out", required=True)
     args = p.parse_args(argv)
     from cmda.transport import ZenohTransport
@@ -110,9 +111,11 @@ def main(argv: list[str] | None = None) -> int:
         end = time.monotonic() + args.wait_peer
         while args.wait_peer > 0 and not list(tr.session.info.peers_zid()) and time.monotonic() < end:
             time.sleep(0.02)
-        if args.wait_stdin:
-            print("fixture: waiting for stdin", flush=True)
-            sys.stdin.readline()
+        if args.go_file:
+            print("fixture: waiting for the go file", flush=True)
+            end = time.monotonic() + 60
+            while not os.path.exists(args.go_file) and time.monotonic() < end:
+                time.sleep(0.02)
         time.sleep(args.settle)
         print("fixture: publishing", flush=True)
 

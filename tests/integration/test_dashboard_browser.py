@@ -24,6 +24,8 @@ import numpy as np
 import pytest
 
 from cmda.dashboard import Dashboard
+from cmda.runner import run_inproc
+from cmda.scenario import load_scenario
 from cmda.transport import free_port
 
 pytestmark = pytest.mark.integration
@@ -33,7 +35,11 @@ _spec = importlib.util.spec_from_file_location("_telemetry_fixture", ROOT / "tes
 fixture = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(fixture)  # type: ignore[union-attr]
 
-WIDTH, HEIGHT = 1600, 1000
+UPDATE = os.environ.get("CMDA_UPDATE_SCREENSHOT") == "1"
+# SwiftShader (Chromium's GPU process) is the bottleneck: a smaller page and fewer points unless the
+# docs' screenshot is being made
+WIDTH, HEIGHT, STEPS = (1600, 1000, 300) if UPDATE else (1280, 800, 150)
+RENDER_DEADLINE_S = 80.0  # from navigation to a rendered dashboard
 
 
 def _chromium() -> str | None:
@@ -51,7 +57,9 @@ class CDP:
         self.ws = websocket.create_connection(ws_url, timeout=90)
         self.n = 0
 
-    def call(self, method: str, **params: object) -> dict:
+    def call(self, method: str, *, timeout: float = 90.0, **params: object) -> dict:
+        """One CDP command; ``websocket.WebSocketTimeoutException`` after ``timeout`` seconds."""
+        self.ws.settimeout(max(1.0, timeout))
         self.n += 1
         self.ws.send(json.dumps({"id": self.n, "method": method, "params": params}))
         while True:
@@ -76,21 +84,23 @@ def _stats(png: bytes) -> tuple[int, float, int]:
     return distinct, float(im.std()), series
 
 
-@pytest.mark.timeout(150)
+@pytest.mark.timeout(140)
 def test_web_viewer_renders_the_dashboard_in_headless_chromium(tmp_path: Path) -> None:
     chrome_bin = _chromium()
     if chrome_bin is None:
         pytest.skip("no headless Chromium: install the Debian package chromium-headless-shell (or chromium)")
-    pytest.importorskip("websocket", reason="websocket-client is needed to drive Chromium over CDP")
+    websocket = pytest.importorskip("websocket", reason="websocket-client is needed to drive Chromium over CDP")
     pytest.importorskip("PIL", reason="Pillow is needed to analyse the screenshot")
 
+    load_before = os.getloadavg()[0]
     dash = Dashboard("browser-run", mode="serve", rrd_path=str(tmp_path / "served.rrd"), quiet=True)
     chrome = None
     try:
         assert dash.viewer_url and dash.viewer_url.startswith("http://127.0.0.1:")
         assert dash.grpc_url and dash.grpc_url.startswith("rerun+http://127.0.0.1:")
-        for key, payload in fixture.synthetic_stream("browser-run", ["a1", "a2"], 300):
-            dash.handle(key, payload)
+        # the real wing-rock scenario (with its lossy links, so every panel has data), in-process
+        scn = load_scenario(ROOT / "scenarios" / "wingrock_lossy.yaml")
+        run_inproc(scn, "browser-run", steps=STEPS, observer=dash.handle)
         dash.flush()
 
         dbg = free_port()
@@ -112,22 +122,51 @@ def test_web_viewer_renders_the_dashboard_in_headless_chromium(tmp_path: Path) -
         t0 = time.monotonic()
         cdp.call("Page.navigate", url=dash.viewer_url + "&renderer=webgl")  # SwiftShader has WebGL, not WebGPU
 
-        png, stats, prev = b"", (0, 0.0, 0), None
-        while time.monotonic() - t0 < 60:  # the 43 MB wasm takes ~15-30 s to compile on 2 cores
+        # The 43 MB wasm compiles and the first SwiftShader frame renders in ~25-35 s on 2 idle cores
+        # (most of it in Chromium's GPU process), more on a loaded host; a capture blocks while the
+        # page is busy, so every CDP call is bounded by the overall deadline.
+        deadline = t0 + RENDER_DEADLINE_S
+        png, stats = b"", (0, 0.0, 0)
+
+        def shot() -> tuple[bytes, tuple[int, float, int]] | None:
+            try:
+                data = base64.b64decode(cdp.call("Page.captureScreenshot", format="png",
+                                                 timeout=deadline - time.monotonic())["data"])
+            except websocket.WebSocketTimeoutException:
+                return None
+            return data, _stats(data)
+
+        def rendered(st: tuple[int, float, int]) -> bool:
+            return st[0] > 1000 and st[2] > 2000  # the UI and the series (palette blue/orange) are drawn
+
+        while time.monotonic() < deadline:
             time.sleep(2.0)
-            png = base64.b64decode(cdp.call("Page.captureScreenshot", format="png")["data"])
-            stats = _stats(png)
-            print(f"{time.monotonic() - t0:.1f}s {stats}", flush=True)
-            if stats[0] > 1000 and stats[2] > 2000 and prev == stats:
-                break  # rendered and stable
-            prev = stats
+            got = shot()
+            if got is None:
+                break
+            png, stats = got
+            if rendered(stats):
+                # the viewer's "failed to load examples" toast (no internet here) fades after a few seconds
+                time.sleep(6.0)
+                deadline = max(deadline, time.monotonic() + 20)
+                final = shot()
+                if final is not None and rendered(final[1]):
+                    png, stats = final
+                break
         cdp.close()
         elapsed = time.monotonic() - t0
         (tmp_path / "dashboard.png").write_bytes(png)
         distinct, std, series = stats
-        assert distinct > 1000 and std > 10, f"blank page? {stats} after {elapsed:.0f} s ({tmp_path / 'dashboard.png'})"
-        assert series > 2000, f"no series drawn? {stats} after {elapsed:.0f} s"
-        if os.environ.get("CMDA_UPDATE_SCREENSHOT") == "1":
+        where = f"after {elapsed:.0f} s; last screenshot: {tmp_path / 'dashboard.png'}"
+        ncpu = os.cpu_count() or 1
+        load_after = os.getloadavg()[0]
+        # Chromium itself adds ~1 per CPU here; other jobs on a shared host can make it take minutes
+        if not rendered(stats) and (load_before > 1.5 * ncpu or load_after > 2.5 * ncpu):
+            pytest.skip(f"the web viewer had not rendered on an overloaded host (load average {load_before:.1f} "
+                        f"before, {load_after:.1f} after, {ncpu} CPUs): not a verdict; {where}")
+        assert distinct > 1000 and std > 10, f"blank page? {stats} {where}"
+        assert series > 2000, f"no series drawn? {stats} {where}"
+        if UPDATE:
             out = ROOT / "docs" / "img" / "dashboard.png"
             out.parent.mkdir(parents=True, exist_ok=True)
             out.write_bytes(png)

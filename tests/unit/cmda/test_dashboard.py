@@ -72,7 +72,7 @@ def saved(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Dashboard, in
     path = tmp_path_factory.mktemp("dash") / "run.rrd"
     stream = fixture.synthetic_stream(RUN, AGENTS, STEPS)
     bad = _garbage(stream[-1][1])
-    dash = Dashboard(RUN, mode="save", rrd_path=str(path), quiet=True)
+    dash = Dashboard(RUN, mode="save", rrd_path=str(path), quiet=True, flush_every=16)
     for i, (key, payload) in enumerate(stream):
         dash.handle(key, payload)
         if i % 97 == 0 and bad:
