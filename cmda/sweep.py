@@ -1,0 +1,635 @@
+"""``cmda sweep``: the intermittent-channel study (loss rate, burstiness, outages x fallback policy).
+
+For every point of the grid the scenario's YAML data is copied and changed in three places only:
+
+* ``links.default.up`` and ``links.default.down`` are replaced by
+  ``{clock: step, loss: <model>}`` (plus the scenario's own ``delay`` of that direction, if it has
+  one; per-agent ``links.agents`` overrides and every other impairment are dropped, so the sweep
+  alone decides the channel). The loss model is ``{model: none}`` for ``p == 0``,
+  ``{model: bernoulli, p: p}`` for a mean burst ``L == 1`` and
+  ``{model: burst, rate: p, mean_burst: L}`` otherwise. An outage of ``L`` steps is a
+  deterministic blackout on both links with no random loss,
+  ``outages: [{start: (20 - 1/2) dt, duration: L dt}]``: the half-step offset keeps the window's
+  edges off every send time (observations are sent at ``k dt``, commands up to ``dt/2`` later),
+  so exactly the messages of steps ``20 .. 19 + L`` are lost in both directions;
+* ``runtime``: the policy, ``buffer`` = ``{plan_buffer: true, fallback: hold}``, ``hold`` =
+  ``{plan_buffer: false, fallback: hold}``, ``zero`` = ``{plan_buffer: false, fallback: zero}``;
+* ``seed``: the scenario's seed + k, k = 0 .. seeds-1. The loss clock is ``step`` and the fate
+  streams are spawned from (seed, link name), so for a given seed every policy and mode sees the
+  same loss pattern (paired samples, common random numbers).
+
+Sweeps: ``--loss`` (Bernoulli, L = 1), ``--burst`` (mean burst L at loss ``--burst-loss``) and
+``--outage`` (blackouts of L steps starting at step 20). Identical variants (e.g. the burst sweep's
+L = 1 and the loss sweep at the same rate) are run once. Each run is an in-process lockstep run
+(:func:`cmda.runner.run_inproc`) in a ``spawn`` worker pool; only YAML dicts cross the process
+boundary. Outputs: ``sweep.csv`` (one row per run), ``summary.json`` (medians / quartiles per grid
+point, ``longest_outage_survived``) and ``cost_vs_loss.png``, ``cost_vs_burst.png``,
+``outage.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import csv
+import datetime as _dt
+import io
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
+
+from cmda.cli import CliError
+
+POLICIES: dict[str, dict[str, Any]] = {
+    "buffer": {"plan_buffer": True, "fallback": "hold"},
+    "hold": {"plan_buffer": False, "fallback": "hold"},
+    "zero": {"plan_buffer": False, "fallback": "zero"},
+}
+OUTAGE_START_STEP = 20
+CONVERGED_FRACTION = 0.1  # converged: final_error < 10 % of ||x0 - x_e|| for every agent
+DEFAULT_LOSS = "0,0.1,0.2,0.3,0.4,0.5"
+
+BASE_COLUMNS = [
+    "sweep", "loss", "burst", "outage", "policy", "mode", "seed",
+    "cost", "state_cost", "tracking_iae", "tail_rms", "final_error", "final_error_ratio",
+    "max_state_violation", "max_input_violation", "within_x", "converged",
+    "commands_missed", "observations_missed", "plan_steps", "fallback_steps", "mpc_failures",
+    "loss_up", "loss_down", "wall_s",
+]
+
+
+# --------------------------------------------------------------------------- grid
+
+
+def loss_model(p: float, burst: float) -> dict[str, Any]:
+    """The ``loss:`` dict for rate ``p`` and mean burst ``burst`` (none / bernoulli / burst)."""
+    if p == 0:
+        return {"model": "none"}
+    if burst == 1:
+        return {"model": "bernoulli", "p": float(p)}
+    return {"model": "burst", "rate": float(p), "mean_burst": float(burst)}
+
+
+def link_dict(base: dict[str, Any] | None, *, p: float = 0.0, burst: float = 1.0, outage: int = 0,
+              dt: float = 1.0) -> dict[str, Any]:
+    """One direction's link dict: step clock, the loss model, the scenario's delay if any, an outage."""
+    out: dict[str, Any] = {"clock": "step", "loss": loss_model(p, burst)}
+    if isinstance(base, dict) and base.get("delay") is not None:
+        out["delay"] = copy.deepcopy(base["delay"])
+    if outage > 0:
+        out["outages"] = [{"start": (OUTAGE_START_STEP - 0.5) * dt, "duration": outage * dt}]
+    return out
+
+
+def variant_data(data: dict[str, Any], *, loss: float = 0.0, burst: float = 1.0, outage: int = 0,
+                 policy: str = "buffer", seed_offset: int = 0) -> dict[str, Any]:
+    """A deep copy of the scenario's YAML data with the links, runtime policy and seed of one run."""
+    if policy not in POLICIES:
+        raise ValueError(f"expected a policy in {sorted(POLICIES)}, got {policy!r}")
+    d = copy.deepcopy(data)
+    links = d.get("links") if isinstance(d.get("links"), dict) else {}
+    default = links.get("default") if isinstance(links.get("default"), dict) else {}
+    dt = float(d["dt"])
+    d["links"] = {"default": {direction: link_dict(default.get(direction), p=loss, burst=burst, outage=outage, dt=dt)
+                              for direction in ("up", "down")}}
+    runtime = dict(d.get("runtime") or {})
+    runtime.update(POLICIES[policy])
+    d["runtime"] = runtime
+    d["seed"] = int(d.get("seed", 0)) + int(seed_offset)
+    return d
+
+
+@dataclass
+class Point:
+    """One row of the study (before its result is known)."""
+
+    sweep: str
+    loss: float
+    burst: float
+    outage: int
+    policy: str
+    mode: str
+    seed: int
+    key: str  # identifies the run (identical variants share it)
+
+
+@dataclass
+class Task:
+    key: str
+    data: dict[str, Any]
+    adapt: bool
+    steps: int | None
+    run_id: str
+
+
+@dataclass
+class Grid:
+    points: list[Point] = field(default_factory=list)
+    tasks: dict[str, Task] = field(default_factory=dict)
+
+
+def _key(data: dict[str, Any], mode: str, steps: int | None) -> str:
+    return json.dumps({"data": data, "mode": mode, "steps": steps}, sort_keys=True, default=str)
+
+
+def build_grid(data: dict[str, Any], *, losses: Iterable[float] = (), bursts: Iterable[float] = (),
+               burst_loss: float = 0.2, outages: Iterable[int] = (), policies: Iterable[str] = ("buffer",),
+               seeds: int = 1, modes: Iterable[str] = ("adaptive",), steps: int | None = None) -> Grid:
+    """Every point of the three sweeps; identical variants become one task."""
+    grid = Grid()
+    losses, bursts, outages, policies, modes = list(losses), list(bursts), list(outages), list(policies), list(modes)
+    specs: list[tuple[str, float, float, int]] = []
+    specs += [("loss", float(p), 1.0, 0) for p in losses]
+    specs += [("burst", float(burst_loss), float(L), 0) for L in bursts]
+    specs += [("outage", 0.0, 1.0, int(L)) for L in outages]
+    for sweep, p, L, out in specs:
+        for policy in policies:
+            for mode in modes:
+                for k in range(seeds):
+                    d = variant_data(data, loss=p, burst=L, outage=out, policy=policy, seed_offset=k)
+                    key = _key(d, mode, steps)
+                    if key not in grid.tasks:
+                        grid.tasks[key] = Task(key, d, mode == "adaptive", steps, f"sweep-{len(grid.tasks)}")
+                    grid.points.append(Point(sweep, p, L, out, policy, mode, d["seed"], key))
+    return grid
+
+
+# --------------------------------------------------------------------------- one run (worker side)
+
+
+def run_metrics(data: dict[str, Any], *, adapt: bool = True, steps: int | None = None,
+                run_id: str = "sweep") -> dict[str, Any]:
+    """Run one variant in-process and reduce it to the sweep's numbers (no files written)."""
+    import numpy as np
+
+    from cmda import report
+    from cmda.runner import RunFailed, run_inproc
+    from cmda.scenario import as_matrix, parse_scenario
+
+    t0 = time.perf_counter()
+    scn = parse_scenario(data, f"<sweep {run_id}>")
+    run = run_inproc(scn, run_id, adapt=adapt, steps=steps)
+    c_arr, c_meta = run.coordinator.arrays(), run.coordinator.counters()
+    if c_meta.get("failed"):
+        raise RunFailed(c_meta["failed"])
+    agents = {a.sender: (a.arrays(), a.counters()) for a in run.agents}
+    traj = report.merge(scn, c_arr, agents)
+    mode = "adaptive" if adapt else "baseline"
+    met = report.build_metrics(scn, mode, "inproc", "lockstep", traj, c_meta, agents)
+    per = met["agents"]
+    ratios, state_cost = {}, {}
+    for a in scn.agents:
+        Q = as_matrix(scn.cfg.mpc.Q, a.model.d, a.model.d, "mpc.Q", scn.source)
+        x, xr = traj[f"{a.id}/x"], traj[f"{a.id}/x_ref"]
+        ex = x[: traj[f"{a.id}/u"].shape[0]] - xr[: traj[f"{a.id}/u"].shape[0]]
+        state_cost[a.id] = float(np.einsum("ti,ij,tj->", ex, Q, ex))
+        scale = float(np.linalg.norm(a.x0 - a.x_e))
+        ratios[a.id] = per[a.id]["final_error"] / scale if scale > 0 else per[a.id]["final_error"]
+    out: dict[str, Any] = {
+        "cost": float(sum(m["cost"] for m in per.values())),
+        "state_cost": float(sum(state_cost.values())),
+        "tracking_iae": float(sum(m["tracking_iae"] for m in per.values())),
+        "tail_rms": float(max(m["tail_rms"] for m in per.values())),
+        "final_error": float(max(m["final_error"] for m in per.values())),
+        "final_error_ratio": float(max(ratios.values())),
+        "max_state_violation": float(max(m["max_state_violation"] for m in per.values())),
+        "max_input_violation": float(max(m["max_input_violation"] for m in per.values())),
+    }
+    for k in ("commands_missed", "observations_missed", "plan_steps", "fallback_steps", "mpc_failures"):
+        out[k] = int(sum(m.get(k, 0) for m in per.values()))
+    for direction in ("up", "down"):
+        sent = dropped = 0
+        for lk in met.get("links", {}).values():
+            c = lk.get(direction) or {}
+            sent += int(c.get("sent", 0))
+            dropped += int(c.get("dropped", 0))
+        out[f"loss_{direction}"] = dropped / sent if sent else 0.0
+    out["within_x"] = out["max_state_violation"] == 0.0
+    out["converged"] = out["final_error_ratio"] < CONVERGED_FRACTION
+    out["agent_cost"] = {aid: float(m["cost"]) for aid, m in per.items()}
+    out["wall_s"] = time.perf_counter() - t0
+    return out
+
+
+def _run_task(task: Task) -> tuple[str, dict[str, Any] | None, str | None]:
+    """Pool worker: never raises (the error text travels back instead of an exception object)."""
+    try:
+        return task.key, run_metrics(task.data, adapt=task.adapt, steps=task.steps, run_id=task.run_id), None
+    except Exception as exc:  # noqa: BLE001 - reported by the parent (Ctrl-C propagates as usual)
+        return task.key, None, f"{type(exc).__name__}: {exc}"
+
+
+def run_tasks(tasks: list[Task], jobs: int, *, quiet: bool = True) -> dict[str, dict[str, Any]]:
+    """Run every task (``jobs`` spawn workers; ``jobs == 1``: in this process). Raises CliError on the first failure."""
+    results: dict[str, dict[str, Any]] = {}
+    bar = None
+    if not quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(tasks), desc="sweep", unit="run", file=sys.stderr, dynamic_ncols=True)
+
+    def take(item: tuple[str, dict[str, Any] | None, str | None]) -> None:
+        key, res, err = item
+        if err is not None:
+            t = next(t for t in tasks if t.key == key)
+            d = t.data
+            raise CliError(f"run failed ({_describe(d, t.adapt)}): {err}")
+        results[key] = res
+        if bar is not None:
+            bar.update(1)
+
+    try:
+        if jobs <= 1 or len(tasks) <= 1:
+            for t in tasks:
+                take(_run_task(t))
+        else:
+            import multiprocessing as mp
+
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(processes=min(jobs, len(tasks))) as pool:
+                for item in pool.imap_unordered(_run_task, tasks, chunksize=1):
+                    take(item)
+    finally:
+        if bar is not None:
+            bar.close()
+    return results
+
+
+def _describe(d: dict[str, Any], adapt: bool) -> str:
+    up = d["links"]["default"]["up"]
+    rt = d["runtime"]
+    return (f"seed {d['seed']}, {'adaptive' if adapt else 'baseline'}, loss {json.dumps(up['loss'])}, "
+            f"outages {json.dumps(up.get('outages', []))}, plan_buffer {rt['plan_buffer']}, fallback {rt['fallback']}")
+
+
+# --------------------------------------------------------------------------- rows, CSV, summary
+
+
+def make_rows(grid: Grid, results: dict[str, dict[str, Any]], agent_ids: list[str]) -> list[dict[str, Any]]:
+    rows = []
+    for pt in grid.points:
+        r = results[pt.key]
+        row: dict[str, Any] = {"sweep": pt.sweep, "loss": pt.loss, "burst": pt.burst, "outage": pt.outage,
+                               "policy": pt.policy, "mode": pt.mode, "seed": pt.seed}
+        for c in BASE_COLUMNS[7:]:
+            row[c] = r[c]
+        for aid in agent_ids:
+            row[f"cost_{aid}"] = r["agent_cost"].get(aid, math.nan)
+        rows.append(row)
+    return rows
+
+
+def columns(agent_ids: list[str]) -> list[str]:
+    i = BASE_COLUMNS.index("cost") + 1
+    return BASE_COLUMNS[:i] + [f"cost_{a}" for a in agent_ids] + BASE_COLUMNS[i:]
+
+
+def csv_bytes(rows: list[dict[str, Any]], agent_ids: list[str]) -> bytes:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=columns(agent_ids), lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: (repr(v) if isinstance(v, float) else v) for k, v in r.items()})
+    return buf.getvalue().encode()
+
+
+def _quantiles(values: list[float]) -> dict[str, float]:
+    import numpy as np
+
+    v = np.asarray(values, dtype=float)
+    return {"median": float(np.median(v)), "q25": float(np.percentile(v, 25)), "q75": float(np.percentile(v, 75))}
+
+
+def aggregate(rows: list[dict[str, Any]], sweep: str) -> list[dict[str, Any]]:
+    """Per (policy, mode, grid value): medians and quartiles over seeds, worst cases, counts."""
+    xkey = {"loss": "loss", "burst": "burst", "outage": "outage"}[sweep]
+    groups: dict[tuple, list[dict[str, Any]]] = {}
+    for r in rows:
+        if r["sweep"] == sweep:
+            groups.setdefault((r["policy"], r["mode"], r[xkey]), []).append(r)
+    out = []
+    for (policy, mode, x), rs in groups.items():
+        g: dict[str, Any] = {"policy": policy, "mode": mode, xkey: x, "seeds": len(rs)}
+        for metric in ("cost", "state_cost", "tracking_iae"):
+            q = _quantiles([r[metric] for r in rs])
+            g.update({f"{metric}_median": q["median"], f"{metric}_q25": q["q25"], f"{metric}_q75": q["q75"]})
+        g.update({
+             "tail_rms_median": _quantiles([r["tail_rms"] for r in rs])["median"],
+             "final_error_ratio_max": max(r["final_error_ratio"] for r in rs),
+             "max_state_violation_median": _quantiles([r["max_state_violation"] for r in rs])["median"],
+             "max_state_violation_max": max(r["max_state_violation"] for r in rs),
+             "max_input_violation_max": max(r["max_input_violation"] for r in rs),
+             "seeds_within_x": sum(1 for r in rs if r["within_x"]),
+             "seeds_converged": sum(1 for r in rs if r["converged"]),
+             "commands_missed_mean": sum(r["commands_missed"] for r in rs) / len(rs),
+             "observations_missed_mean": sum(r["observations_missed"] for r in rs) / len(rs),
+             "plan_steps_mean": sum(r["plan_steps"] for r in rs) / len(rs),
+             "fallback_steps_mean": sum(r["fallback_steps"] for r in rs) / len(rs),
+             "loss_up_mean": sum(r["loss_up"] for r in rs) / len(rs),
+             "loss_down_mean": sum(r["loss_down"] for r in rs) / len(rs)})
+        if sweep != "outage":
+            g["burst" if sweep == "loss" else "loss"] = rs[0]["burst" if sweep == "loss" else "loss"]
+        out.append(g)
+    out.sort(key=lambda g: (g["mode"], g["policy"], g[xkey]))
+    return out
+
+
+def longest_outage_survived(rows: list[dict[str, Any]], mode: str = "adaptive") -> dict[str, int | None]:
+    """Per policy: the longest outage L (steps) for which every seed stays within X and converges."""
+    out: dict[str, int | None] = {}
+    by: dict[tuple[str, int], list[dict[str, Any]]] = {}
+    for r in rows:
+        if r["sweep"] == "outage" and r["mode"] == mode:
+            by.setdefault((r["policy"], r["outage"]), []).append(r)
+    for policy in dict.fromkeys(p for p, _ in by):
+        ok = [L for (p, L), rs in by.items() if p == policy and all(r["within_x"] and r["converged"] for r in rs)]
+        out[policy] = max(ok) if ok else None
+    return out
+
+
+# --------------------------------------------------------------------------- plots
+
+_COLORS = {"buffer": "tab:blue", "hold": "tab:orange", "zero": "tab:green"}
+_STYLES = {"adaptive": "-", "baseline": "--"}
+_YLABEL = {"cost": "cost J (sum over agents)", "state_cost": "state part of J: sum (x - x^r)' Q (x - x^r)",
+           "max_state_violation_max": "max state violation (worst seed)"}
+
+
+def _lines(ax, agg: list[dict[str, Any]], xkey: str, metric: str = "cost") -> None:
+    """One line per (policy, mode): the median over seeds with a 25-75 % band (``metric`` with
+    ``_median``/``_q25``/``_q75`` entries) or the value itself (a ``*_max`` entry)."""
+    series: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for g in agg:
+        series.setdefault((g["policy"], g["mode"]), []).append(g)
+    modes = {m for _, m in series}
+    banded = f"{metric}_median" in agg[0]
+    for (policy, mode), gs in series.items():
+        gs = sorted(gs, key=lambda g: g[xkey])
+        x = [g[xkey] for g in gs]
+        color = _COLORS.get(policy)
+        label = policy if len(modes) == 1 else f"{policy} ({mode})"
+        y = [g[f"{metric}_median"] if banded else g[metric] for g in gs]
+        ax.plot(x, y, _STYLES.get(mode, "-"), color=color, marker="o", ms=3, label=label)
+        if banded:
+            ax.fill_between(x, [g[f"{metric}_q25"] for g in gs], [g[f"{metric}_q75"] for g in gs], color=color,
+                            alpha=0.15 if mode == "adaptive" else 0.08, lw=0)
+    ax.set_ylabel(_YLABEL.get(metric, metric), fontsize=8)
+    ax.grid(alpha=0.3)
+    if banded:
+        vals = [v for g in agg for v in (g[f"{metric}_q25"], g[f"{metric}_q75"]) if v > 0]
+        if vals and max(vals) / min(vals) > 30:
+            ax.set_yscale("log")
+
+
+def _figure(ncols: int, width_each: float = 5.2, height: float = 4.0):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width_each * ncols, height))
+    FigureCanvasAgg(fig)
+    return fig, [fig.add_subplot(1, ncols, i + 1) for i in range(ncols)]
+
+
+def write_plots(out: Path, scenario: str, summary: dict[str, Any]) -> list[Path]:
+    """cost_vs_loss.png, cost_vs_burst.png, outage.png (for the sweeps that ran)."""
+    paths = []
+    band = "median over seeds, 25-75 % band"
+    if summary.get("loss"):
+        fig, axes = _figure(2)
+        for ax, metric in zip(axes, ("cost", "state_cost")):
+            _lines(ax, summary["loss"], "loss", metric)
+            ax.set_xlabel("loss rate p (Bernoulli, both links)")
+        axes[0].legend(fontsize=7)
+        fig.suptitle(f"{scenario}: cost vs i.i.d. loss ({band})", fontsize=10)
+        paths.append(out / "cost_vs_loss.png")
+        fig.savefig(paths[-1], dpi=110, bbox_inches="tight")
+    if summary.get("burst"):
+        fig, axes = _figure(2)
+        for ax, metric in zip(axes, ("cost", "state_cost")):
+            _lines(ax, summary["burst"], "burst", metric)
+            ax.set_xscale("log", base=2)
+            ticks = sorted({g["burst"] for g in summary["burst"]})
+            ax.set_xticks(ticks, [f"{t:g}" for t in ticks])
+            ax.set_xticks([], minor=True)
+            ax.set_xlabel("mean burst length L (messages)")
+        axes[0].legend(fontsize=7)
+        fig.suptitle(f"{scenario}: cost vs burstiness at loss rate {summary['grid']['burst_loss']:g} ({band})",
+                     fontsize=10)
+        paths.append(out / "cost_vs_burst.png")
+        fig.savefig(paths[-1], dpi=110, bbox_inches="tight")
+    if summary.get("outage"):
+        fig, axes = _figure(3, 4.6)
+        for ax, metric in zip(axes, ("max_state_violation_max", "cost", "state_cost")):
+            _lines(ax, summary["outage"], "outage", metric)
+            ax.set_xlabel(f"outage length L (steps, from step {OUTAGE_START_STEP})")
+        axes[0].legend(fontsize=7)
+        fig.suptitle(f"{scenario}: blackout of both links ({band}; left: worst seed)", fontsize=10)
+        paths.append(out / "outage.png")
+        fig.savefig(paths[-1], dpi=110, bbox_inches="tight")
+    return paths
+
+
+# --------------------------------------------------------------------------- flags
+
+
+def _split(text: str, flag: str) -> list[str]:
+    items = [s.strip() for s in str(text).split(",")]
+    if not items or any(s == "" for s in items):
+        raise CliError(f"{flag}: expected a comma-separated list, got {text!r}")
+    return items
+
+
+def _numbers(text: str, flag: str, what: str, ok, conv=float) -> list:
+    vals = []
+    for s in _split(text, flag):
+        try:
+            v = conv(s)
+        except ValueError:
+            raise CliError(f"{flag}: expected {what}, got {s!r}") from None
+        if isinstance(v, float) and not math.isfinite(v) or not ok(v):
+            raise CliError(f"{flag}: expected {what}, got {s}")
+        vals.append(v)
+    return sorted(set(vals))
+
+
+def _int(text: str, flag: str, lo: int) -> int:
+    try:
+        v = int(str(text))
+    except ValueError:
+        raise CliError(f"{flag}: expected an integer >= {lo}, got {text!r}") from None
+    if v < lo:
+        raise CliError(f"{flag}: expected an integer >= {lo}, got {v}")
+    return v
+
+
+def parse_flags(args: argparse.Namespace) -> dict[str, Any]:
+    """Validate the sweep flags; every problem is a one-line ``CliError("--flag: expected …, got …")``."""
+    losses = ([] if str(args.loss).strip().lower() == "none" else
+              _numbers(args.loss, "--loss", "loss probabilities in [0, 1]", lambda v: 0.0 <= v <= 1.0))
+    try:
+        burst_loss = float(args.burst_loss)
+    except ValueError:
+        raise CliError(f"--burst-loss: expected a loss rate in (0, 1), got {args.burst_loss!r}") from None
+    if not (0.0 < burst_loss < 1.0):
+        raise CliError(f"--burst-loss: expected a loss rate in (0, 1), got {args.burst_loss}")
+    bursts = (_numbers(args.burst, "--burst", "mean burst lengths >= 1 (messages)", lambda v: v >= 1.0)
+              if args.burst is not None else [])
+    for L in bursts:
+        if L > 1 and burst_loss / (L * (1.0 - burst_loss)) > 1.0:
+            raise CliError(f"--burst: expected rate / (L (1 - rate)) <= 1 for the Gilbert chain with rate "
+                           f"--burst-loss {burst_loss:g}, got {burst_loss / (L * (1.0 - burst_loss)):.3g} for L = {L:g}")
+    outages = (_numbers(args.outage, "--outage", "outage lengths in steps (integers >= 0)", lambda v: v >= 0, int)
+               if args.outage is not None else [])
+    policies = _split(args.policy, "--policy")
+    bad = [p for p in policies if p not in POLICIES]
+    if bad:
+        raise CliError(f"--policy: expected a comma-separated subset of {', '.join(POLICIES)}, got {bad[0]!r}")
+    policies = list(dict.fromkeys(policies))
+    seeds = _int(args.seeds, "--seeds", 1)
+    jobs = _int(args.jobs, "--jobs", 1) if args.jobs is not None else (os.cpu_count() or 1)
+    steps = _int(args.steps, "--steps", 1) if args.steps is not None else None
+    if not (losses or bursts or outages):
+        raise CliError("--loss/--burst/--outage: expected at least one sweep, got none")
+    return {"losses": losses, "bursts": bursts, "burst_loss": burst_loss, "outages": outages, "policies": policies,
+            "seeds": seeds, "jobs": jobs, "steps": steps, "modes": ["adaptive", "baseline"] if args.compare else ["adaptive"]}
+
+
+def _fresh_out(path: Path) -> None:
+    if path.exists() and (not path.is_dir() or any(path.iterdir())):
+        raise CliError(f"--out: expected a new or empty directory, got existing {str(path)!r} (nothing was changed)")
+
+
+# --------------------------------------------------------------------------- command
+
+
+def _load_data(path: str) -> tuple[dict[str, Any], Any]:
+    import yaml
+
+    from cmda.scenario import ScenarioError, load_scenario
+
+    try:
+        scn = load_scenario(path)  # the one-line errors for a missing file or bad YAML / schema
+    except ScenarioError as exc:
+        raise CliError(str(exc)) from None
+    data = yaml.safe_load(Path(path).read_text())
+    return data, scn
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from cmda.node import atomic_write_bytes
+    from cmda.scenario import ScenarioError, parse_scenario
+
+    flags = parse_flags(args)
+    data, scn = _load_data(args.scenario)
+    out = Path(args.out) if args.out else Path("runs") / f"sweep-{scn.name}-{_dt.datetime.now():%Y%m%d-%H%M%S}"
+    _fresh_out(out)
+    grid = build_grid(data, losses=flags["losses"], bursts=flags["bursts"], burst_loss=flags["burst_loss"],
+                      outages=flags["outages"], policies=flags["policies"], seeds=flags["seeds"],
+                      modes=flags["modes"], steps=flags["steps"])
+    tasks = list(grid.tasks.values())
+    for t in tasks:  # every variant is valid before anything runs
+        try:
+            parse_scenario(t.data, scn.source)
+        except ScenarioError as exc:
+            raise CliError(f"sweep variant ({_describe(t.data, t.adapt)}): {exc}") from None
+    if not args.quiet:
+        print(f"cmda sweep: {scn.name}: {len(grid.points)} runs in the grid, {len(tasks)} distinct, "
+              f"{min(flags['jobs'], len(tasks))} worker(s)", file=sys.stderr)
+    work = out.with_name(out.name + ".partial")
+    if work.exists():
+        shutil.rmtree(work)
+    work.mkdir(parents=True)
+    t0 = time.perf_counter()
+    try:
+        results = run_tasks(tasks, flags["jobs"], quiet=args.quiet)
+        agent_ids = [a.id for a in scn.agents]
+        rows = make_rows(grid, results, agent_ids)
+        atomic_write_bytes(work / "sweep.csv", csv_bytes(rows, agent_ids))
+        summary = build_summary(scn, args, flags, rows, n_tasks=len(tasks), wall_s=time.perf_counter() - t0)
+        atomic_write_bytes(work / "summary.json", json.dumps(summary, indent=2).encode())
+        write_plots(work, scn.name, summary)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        print("cmda: sweep: no result written", file=sys.stderr)
+        raise
+    if out.exists():
+        out.rmdir()
+    work.rename(out)
+    print_table(summary, sys.stdout)
+    print(f"outputs in {out}")
+    return 0
+
+
+def build_summary(scn, args: argparse.Namespace, flags: dict[str, Any], rows: list[dict[str, Any]], *,
+                  n_tasks: int, wall_s: float) -> dict[str, Any]:
+    summary: dict[str, Any] = {
+        "scenario": scn.name, "source": str(args.scenario), "base_seed": scn.cfg.seed,
+        "steps": flags["steps"] if flags["steps"] is not None else scn.cfg.steps, "dt": scn.dt,
+        "grid": {"loss": flags["losses"], "burst": flags["bursts"], "burst_loss": flags["burst_loss"],
+                 "outage": flags["outages"], "outage_start_step": OUTAGE_START_STEP,
+                 "policy": flags["policies"], "modes": flags["modes"], "seeds": flags["seeds"]},
+        "policies": {p: POLICIES[p] for p in flags["policies"]},
+        "runs": len(rows), "distinct_runs": n_tasks, "jobs": flags["jobs"], "wall_s": wall_s,
+        "survival_criterion": (f"every seed: max_state_violation == 0 (within X at every step) and, for every "
+                               f"agent, final_error < {CONVERGED_FRACTION:g} * ||x0 - x_e|| (converged)"),
+    }
+    for sweep in ("loss", "burst", "outage"):
+        agg = aggregate(rows, sweep)
+        if agg:
+            summary[sweep] = agg
+    if flags["outages"]:
+        summary["longest_outage_survived"] = longest_outage_survived(rows, flags["modes"][0])
+        summary["longest_outage_survived_by_mode"] = {m: longest_outage_survived(rows, m) for m in flags["modes"]}
+    return summary
+
+
+def print_table(summary: dict[str, Any], fh) -> None:
+    """Median cost and state cost per policy (and mode) for each grid value, small tables per sweep."""
+    for sweep, metric in (("loss", "cost"), ("loss", "state_cost"), ("burst", "cost"), ("burst", "state_cost"),
+                          ("outage", "cost"), ("outage", "state_cost")):
+        agg = summary.get(sweep)
+        if not agg:
+            continue
+        xs = sorted({g[sweep] for g in agg})
+        series = list(dict.fromkeys((g["policy"], g["mode"]) for g in agg))
+        cell = {(g["policy"], g["mode"], g[sweep]): g for g in agg}
+        head = f"{'median ' + metric + ', ' + sweep:>24s} " + " ".join(f"{x:>9g}" for x in xs)
+        print(head, file=fh)
+        for policy, mode in series:
+            vals = []
+            for x in xs:
+                g = cell.get((policy, mode, x))
+                vals.append(f"{g[metric + '_median']:9.4g}" if g else f"{'-':>9s}")
+            print(f"{policy + ' (' + mode + ')':>24s} " + " ".join(vals), file=fh)
+    if "longest_outage_survived" in summary:
+        print(f"longest outage survived (steps): {summary['longest_outage_survived']}", file=fh)
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "sweep", help="the intermittent-channel study: loss rate, burstiness and outages x fallback policy",
+        description="Run a scenario over a grid of emulated channels (in-process, lockstep, worker processes) and "
+                    "write sweep.csv, summary.json and plots.")
+    p.add_argument("scenario")
+    p.add_argument("--loss", default=DEFAULT_LOSS, metavar="P,P,..",
+                   help=f"Bernoulli loss rates on both links (default {DEFAULT_LOSS}; 'none': no loss sweep)")
+    p.add_argument("--seeds", default="20", metavar="K", help="seeds per grid point: scenario seed + 0..K-1 (default 20)")
+    p.add_argument("--burst", metavar="L,L,..", help="mean burst lengths for the burstiness sweep (at --burst-loss)")
+    p.add_argument("--burst-loss", default="0.2", metavar="P", help="loss rate of the burstiness sweep (default 0.2)")
+    p.add_argument("--policy", default="buffer,hold,zero", metavar="NAME,..",
+                   help="buffer (plan buffer, then hold), hold (no buffer, hold), zero (no buffer, u = 0)")
+    p.add_argument("--outage", metavar="L,L,..",
+                   help=f"blackout lengths in steps on both links, from step {OUTAGE_START_STEP} (0: none)")
+    p.add_argument("--compare", action="store_true", help="also run the baseline (no adaptation) for every point")
+    p.add_argument("--steps", type=int, metavar="N", help="steps per run (default: the scenario's)")
+    p.add_argument("--jobs", metavar="J", help="worker processes (default: the number of CPUs)")
+    p.add_argument("--out", metavar="DIR", help="output directory (default runs/sweep-<scenario>-<time>/)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar, no grid summary on stderr")
+    p.set_defaults(fn=cmd_sweep)
+    return p
