@@ -186,6 +186,12 @@ def _summary(results: dict[str, Any], out: Path, quiet: bool) -> None:
             print(f"{mode:9s} {aid}: final_error={m['final_error']:.4g} tail_rms={m['tail_rms']:.4g} "
                   f"cost={m['cost']:.4g} weight_error={m['weight_error']:.4g} "
                   f"max_state_violation={m['max_state_violation']:.3g} saturated_steps={m['saturated_steps']}")
+        for aid, links in r["metrics"].get("links", {}).items():
+            for d, c in links.items():
+                if c:
+                    print(f"{mode:9s} {aid}/{d}: sent={c['sent']} delivered={c['delivered']} dropped={c['dropped']} "
+                          f"duplicated={c['duplicated']} in_flight={c['in_flight']} "
+                          f"loss={c['realised_loss_rate']:.3f} mean_burst={c['mean_burst']:.2f}")
     print(f"outputs in {out}")
 
 

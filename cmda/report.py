@@ -99,6 +99,7 @@ def build_metrics(scn: Scenario, mode: str, transport: str, clock: str, traj: di
         ca = c_meta.get("agents", {}).get(aid, {})
         met["agents"][aid]["observations_missed"] = int(ca.get("observations_missed", 0))
         met["agents"][aid]["mpc_failures"] = int(ca.get("mpc_failures", 0))
+        met["agents"][aid]["acknowledged"] = ca.get("acknowledged", {})
     links = {}
     for aid, (_, meta) in agents.items():
         up = meta.get("links", {}).get("up")

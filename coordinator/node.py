@@ -48,6 +48,7 @@ class _Served:
         self.x_hat: np.ndarray | None = None   # state used at the last step (received or predicted)
         self.u_a = None                        # last reported adaptive component
         self.u_m = None                        # first element of the last command sent
+        self.acked = {"fresh": 0, "plan": 0, "fallback": 0}  # in-band acks: what the agent applied at t-1
 
 
 class CoordinatorNode(NodeBase):
@@ -142,8 +143,10 @@ class CoordinatorNode(NodeBase):
             return
         s.observations_missed += 1
         a = s.ctrl.agent
-        u_prev = a.U.clip(s.u_m + s.u_a)  # what the agent applied if our last command arrived
-        x_pred = a.model.step(s.x_hat, u_prev)
+        if self.scn.cfg.runtime.observation_policy == "hold":
+            x_pred = s.x_hat  # solve on the last known state
+        else:  # predict: nominal model, the input the agent applied if our last command arrived
+            x_pred = a.model.step(s.x_hat, a.U.clip(s.u_m + s.u_a))
         self._serve(aid, s, step, x_pred, s.u_a, predicted=True, arrival=None, t_in=time.perf_counter())
 
     def _on_observation(self, aid: str, s: _Served, obs: Observation, arrival: float | None = None) -> None:
@@ -177,6 +180,9 @@ class CoordinatorNode(NodeBase):
             self.tr.publish(keys.telemetry(self.run_id, "design", aid), codec.encode(info))
             self.event("info", f"agent {aid} joined at step {step}; governor solved in {ref.solve_ms:.1f} ms")
         s.observations_missed += max(0, step - s.last_step - 1)  # realtime: gaps in the steps received
+        src = {0: "fresh", 1: "plan", 2: "fallback"}.get(obs.applied_source)
+        if src is not None:
+            s.acked[src] += 1
         u_a = obs.u_a if self.adapt else np.zeros_like(obs.u_a)
         self._serve(aid, s, step, obs.x, u_a, predicted=False, arrival=arrival, t_in=t_in)
 
@@ -260,6 +266,7 @@ class CoordinatorNode(NodeBase):
             d = s.ctrl.design
             agents[aid] = {"joined": s.joined, "done": s.done, "lost": s.lost,
                            "mpc_failures": s.ctrl.failures, "observations_missed": s.observations_missed,
+                           "acknowledged": dict(s.acked),
                            "solve_ms": percentiles(s.solve_ms), "step_ms": percentiles(s.step_ms),
                            "governor_ms": s.ctrl.ref.solve_ms if s.ctrl.ref is not None else None,
                            "X_r": [d.X_r.lo.tolist(), d.X_r.hi.tolist()], "U_r": [d.U_r.lo.tolist(), d.U_r.hi.tolist()],

@@ -75,3 +75,29 @@ def test_replay_without_traces_is_a_clear_error(tmp_path):
     assert "--replay-links: expected a run directory with recorded link traces" in r.stderr
     assert "Traceback" not in r.stderr
     assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.timeout(200)
+def test_observation_policies_predict_and_hold():
+    import yaml
+
+    from cmda.runner import run_inproc
+    from cmda.scenario import parse_scenario
+
+    data = yaml.safe_load(open(SCN))
+    data["links"] = {"default": {"up": {"clock": "step", "loss": {"model": "bernoulli", "p": 0.4}},
+                                 "down": {"clock": "step", "loss": {"model": "none"}}}}
+    out = {}
+    for policy in ("predict", "hold"):
+        data["runtime"]["observation_policy"] = policy
+        run = run_inproc(parse_scenario(data, "policy.yaml"), f"pol-{policy}", steps=120)
+        served = run.coordinator.served["a1"]
+        assert served.observations_missed > 20
+        assert sum(served.predicted) == served.observations_missed  # every lost observation was bridged
+        acked = run.coordinator.counters()["agents"]["a1"]["acknowledged"]
+        assert acked["fresh"] > 0 and acked["fallback"] == 0  # lossless downlink: every command arrived
+        out[policy] = np.array(run.agents[0].rec["x"])
+        a = run.agents[0]
+        assert all(a.spec.X.contains(x) for x in a.rec["x"])
+    # the coordinator solved on different states, so the closed loops differ
+    assert np.max(np.abs(out["predict"] - out["hold"])) > 1e-6
