@@ -29,6 +29,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from _machine import cpu_model  # benchmarks/ is on sys.path when a script runs
+
 from cmda import codec
 from cmda import messages as msg
 
@@ -118,14 +120,7 @@ def best_us(fn: Callable[[], Any], number: int, repeat: int) -> float:
 
 
 def machine() -> dict[str, Any]:
-    cpu = "?"
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model()
     return {"cpu": cpu, "cpus": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__,
             "platform": platform.platform()}
 

@@ -48,6 +48,8 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from _machine import cpu_model  # benchmarks/ is on sys.path when a script runs
+
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = Path(__file__).resolve().parent / "results" / "solvers.json"
 RATE_HZ = 20.0
@@ -78,14 +80,7 @@ def stderr_to(path: Path) -> Iterator[None]:
 
 
 def machine() -> dict[str, Any]:
-    cpu = "?"
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model()
     import casadi
     import osqp
 
