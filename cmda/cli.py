@@ -92,15 +92,18 @@ def _execute(scn, scenario_path: Path, work: Path, *, mode: str, transport: str,
             launch = Launch(scenario_path, run_id, work, adapt=adapt, steps=steps, clock=clock,
                             time_scale=time_scale, viewer=viewer, zenoh_config=zenoh_config, seed=scn.cfg.seed,
                             replay_links=replay_links)
-            started = time.monotonic()
+            progress_step = [0]
+
+            def on_step(k: int) -> None:  # called on a Zenoh thread: only store
+                progress_step[0] = max(progress_step[0], k)
 
             def tick() -> None:
-                if bar is not None:
-                    # progress from the agents' telemetry is not observed here; show elapsed time
-                    bar.set_postfix_str(f"{time.monotonic() - started:.1f} s")
+                if bar is not None and bar.n != progress_step[0]:
+                    bar.n = progress_step[0]
+                    bar.refresh()
 
             try:
-                launch.run([a.id for a in scn.agents], on_progress=tick)
+                launch.run([a.id for a in scn.agents], on_progress=tick, on_step=None if quiet else on_step)
             except LaunchFailed as exc:
                 raise CliError(f"run failed: {exc}") from None
         if bar is not None:

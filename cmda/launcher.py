@@ -134,8 +134,33 @@ class Launch:
             self.children.append(Child(f"agent {aid}", args, logs / f"agent-{aid}.log"))
         return endpoint
 
-    def run(self, agent_ids: list[str], on_progress=None) -> None:
-        self.build(agent_ids)
+    def _watch_progress(self, endpoint: str, on_step):
+        """Observe the agents' telemetry to report progress (an observer like the dashboard)."""
+        from cmda import codec, keys
+        from cmda.messages import AgentTelemetry
+        from cmda.transport import ZenohTransport
+
+        try:
+            tr = ZenohTransport("launcher", listen=[], connect=[endpoint], config_file=self.zenoh_config)
+        except Exception:  # noqa: BLE001 - progress is cosmetic; the run does not depend on it
+            return None
+        steps: dict[str, int] = {}
+
+        def on_sample(key: str, payload: bytes) -> None:
+            try:
+                msg = codec.decode(payload, AgentTelemetry)
+            except codec.DecodeError:
+                return
+            steps[keys.last_chunk(key)] = msg.header.step + 1
+            on_step(min(steps.values()) if len(steps) == self.n_agents else 0)
+
+        tr.subscribe(f"cmda/{self.run_id}/tel/agent/*", on_sample)
+        return tr
+
+    def run(self, agent_ids: list[str], on_progress=None, on_step=None) -> None:
+        endpoint = self.build(agent_ids)
+        self.n_agents = len(agent_ids)
+        watcher = None
         stop_requested: list[int] = []
 
         def on_signal(signum, frame):  # noqa: ARG001
@@ -155,6 +180,8 @@ class Launch:
             for c in self.children:
                 if c.proc is None:
                     c.start()
+            if on_step is not None:
+                watcher = self._watch_progress(endpoint, on_step)
             t_end = time.monotonic() + self.timeout
             nodes = [c for c in self.children if c.critical]
             while True:
@@ -175,6 +202,8 @@ class Launch:
             if dash is not None:
                 dash.stop(30)
         finally:
+            if watcher is not None:
+                watcher.close()
             for c in reversed(self.children):
                 c.stop()
             for s, h in old.items():

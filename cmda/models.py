@@ -146,8 +146,8 @@ def load_plugin(spec: str) -> Callable[..., Any]:
     mod_name, fn_name = spec.split(":")
     try:
         mod = importlib.import_module(mod_name)
-    except ImportError as exc:
-        raise ModelError(f"plug-in {spec!r}: expected an importable module, got {exc}") from None
+    except Exception as exc:  # ImportError, or anything the user's module raises while importing
+        raise ModelError(f"plug-in {spec!r}: expected an importable module, got {type(exc).__name__}: {exc}") from None
     fn = getattr(mod, fn_name, None)
     if not callable(fn):
         raise ModelError(f"plug-in {spec!r}: expected a function {fn_name!r} in {mod_name}, got none")
@@ -199,8 +199,8 @@ def wingrock_threshold(x_lo: np.ndarray, x_hi: np.ndarray, input_scale: float, f
 def wingrock_features(threshold: float, input_scale: float = 1.0, output_scale: float = 1.0) -> Features:
     """``phi(x) = output_scale * sat_c(beta(input_scale * x))`` with ``c = threshold``."""
     c, s_in, s_out = float(threshold), float(input_scale), float(output_scale)
-    if c <= 0:
-        raise ModelError(f"wingrock threshold: expected > 0, got {c}")
+    if not (np.isfinite(c) and c > 0):
+        raise ModelError(f"wingrock threshold: expected a finite number > 0, got {c}")
 
     def build(x: Any, t: Any) -> Any:
         b = wingrock_beta(s_in * x[0], s_in * x[1], ca.fabs)
