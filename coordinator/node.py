@@ -145,8 +145,9 @@ class CoordinatorNode(NodeBase):
         a = s.ctrl.agent
         if self.scn.cfg.runtime.observation_policy == "hold":
             x_pred = s.x_hat  # solve on the last known state
-        else:  # predict: nominal model, the input the agent applied if our last command arrived
-            x_pred = a.model.step(s.x_hat, a.U.clip(s.u_m + s.u_a))
+        else:  # predict: the nominal model with the MPC component the agent applied if our last command
+            # arrived; u^a is taken to cancel the disturbance, as in the MPC's own prediction
+            x_pred = a.model.step(s.x_hat, a.U.clip(s.u_m + s.u_a) - s.u_a)
         self._serve(aid, s, step, x_pred, s.u_a, predicted=True, arrival=None, t_in=time.perf_counter())
 
     def _on_observation(self, aid: str, s: _Served, obs: Observation, arrival: float | None = None) -> None:
