@@ -34,10 +34,6 @@ class AgentState:
     x: np.ndarray
     K: np.ndarray
 
-    @property
-    def t(self) -> float:
-        return self.step  # step index; sim time is step * dt
-
 
 @dataclass(frozen=True)
 class StepOutput:

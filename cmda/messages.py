@@ -154,6 +154,3 @@ class Envelope:
 MESSAGE_TYPES: tuple[type, ...] = (Observation, Command, AgentTelemetry, AgentInfo, DesignInfo,
                                    CoordinatorTelemetry, LinkTelemetry, Event, Envelope)
 
-
-def empty(n: int) -> np.ndarray:
-    return np.zeros(n)

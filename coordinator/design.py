@@ -102,13 +102,6 @@ def input_gain_bound(model: Model, X: Box, U: Box) -> float:
     return best
 
 
-def lqr_terminal(model: Model, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    from coordinator.tightening import lqr_gain
-
-    K, P = lqr_gain(model.A, model.B, Q, R)
-    return K, P
-
-
 def design_agent(scn: Scenario, spec: AgentSpec | NominalAgent) -> AgentDesign:
     a = spec if isinstance(spec, NominalAgent) else nominal(spec)
     cfg = scn.cfg
@@ -126,7 +119,9 @@ def design_agent(scn: Scenario, spec: AgentSpec | NominalAgent) -> AgentDesign:
     U_prime = Box(a.U.lo + ua_max, a.U.hi - ua_max)
     info: dict[str, Any] = {"mode": cfg.tightening.mode}
     if cfg.mpc.Qf == "lqr":
-        _, Qf = lqr_terminal(a.model, Q_mpc, R_mpc)
+        from coordinator.tightening import lqr_gain
+
+        _, Qf = lqr_gain(a.model.A, a.model.B, Q_mpc, R_mpc)
     else:
         Qf = as_matrix(cfg.mpc.Qf, d, d, "mpc.Qf", src)
     t = cfg.tightening

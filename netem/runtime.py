@@ -27,7 +27,7 @@ from netem.link import Link
 Publish = Callable[[bytes], None]
 
 
-def link_telemetry(header, sender) -> "LinkTelemetry":
+def link_telemetry(header, sender):
     """A :class:`cmda.messages.LinkTelemetry` from a sender's cheap counters."""
     from cmda.messages import LinkTelemetry
 
