@@ -91,7 +91,7 @@ def _execute(scn, scenario_path: Path, work: Path, *, mode: str, transport: str,
 
             launch = Launch(scenario_path, run_id, work, adapt=adapt, steps=steps, clock=clock,
                             time_scale=time_scale, viewer=viewer, zenoh_config=zenoh_config, seed=scn.cfg.seed,
-                            replay_links=replay_links)
+                            replay_links=replay_links, keep_viewer=not quiet and sys.stdin.isatty())
             progress_step = [0]
 
             def on_step(k: int) -> None:  # called on a Zenoh thread: only store

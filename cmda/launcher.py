@@ -97,6 +97,7 @@ class Launch:
     timeout: float = 1800.0
     seed: int | None = None
     replay_links: str | None = None
+    keep_viewer: bool = True  # serve: keep the web viewer up after the run until Ctrl-C
     children: list[Child] = field(default_factory=list)
 
     def _cli(self, *args: str) -> list[str]:
@@ -177,6 +178,9 @@ class Launch:
                     time.sleep(0.05)
                 if dash.poll() is not None:
                     raise LaunchFailed(f"the dashboard exited with code {dash.returncode}:\n{dash.tail()}")
+                if self.viewer == "serve" and ready.exists():
+                    url = ready.read_text().strip()
+                    print(f"cmda: live dashboard at {url}", file=sys.stderr, flush=True)
             for c in self.children:
                 if c.proc is None:
                     c.start()
@@ -199,6 +203,10 @@ class Launch:
                 if on_progress is not None:
                     on_progress()
                 time.sleep(0.05)
+            if dash is not None and self.viewer == "serve" and self.keep_viewer:
+                print("cmda: run finished; the web viewer stays up until Ctrl-C", file=sys.stderr, flush=True)
+                while not stop_requested and dash.poll() is None:
+                    time.sleep(0.1)
             if dash is not None:
                 dash.stop(30)
         finally:
