@@ -18,7 +18,7 @@ import numpy as np
 
 from agent import adaptive
 from agent import buffer as buf
-from agent.core import AgentParams, AgentState, StepOutput, initial_state, step
+from agent.core import AgentParams, AgentState, StepOutput, adaptive_component, initial_state, step
 from cmda import codec, keys
 from cmda.messages import AgentInfo, AgentTelemetry, Command, Envelope, Event, Observation
 from cmda.node import NodeBase, percentiles, save_record
@@ -61,6 +61,7 @@ class AgentNode(NodeBase):
         self.pending: list[tuple[float, int, Command]] = []  # lockstep: commands not yet arrived (virtual time)
         self.deadline_frac = rt.deadline
         self.Gi = self.params.Gamma_inv
+        self._V_next: float | None = None  # V_a of the K the next step starts from
         self.rec: dict[str, list[Any]] = {k: [] for k in
                                           ("x", "u_mpc", "u_adapt", "u", "K", "V_a", "source", "saturated",
                                            "x_ref", "u_ref", "rtt_ms")}
@@ -139,7 +140,7 @@ class AgentNode(NodeBase):
 
     def _publish_obs(self, final: bool = False) -> None:
         s = self.state
-        _, u_a = self._adaptive(s)
+        _, u_a = adaptive_component(self.params, s)
         sel = self.last_sel
         obs = Observation(self.header(s.step), s.x, u_a,
                           sel.plan_id if sel else -1, sel.plan_index if sel else -1,
@@ -162,11 +163,6 @@ class AgentNode(NodeBase):
         from netem.runtime import link_telemetry
 
         self.tr.publish(self._k_link, codec.encode(link_telemetry(self.header(step), self.uplink)))
-
-    def _adaptive(self, s: AgentState) -> tuple[np.ndarray, np.ndarray]:
-        from agent.core import adaptive_component
-
-        return adaptive_component(self.params, s)
 
     def handle(self, key: str, payload: bytes) -> None:
         """Lockstep handling of one incoming command or emulated-link envelope."""
@@ -238,7 +234,8 @@ class AgentNode(NodeBase):
         r["u_adapt"].append(out.u_a if sel.apply_adaptive else np.zeros_like(out.u_a))
         r["u"].append(out.u)
         r["K"].append(s0.K)
-        r["V_a"].append(adaptive.lyapunov(s0.K, self.spec.W, self.Gi))
+        V_t = self._V_next if self._V_next is not None else adaptive.lyapunov(s0.K, self.spec.W, self.Gi)
+        r["V_a"].append(V_t)
         r["source"].append(sel.source)
         r["saturated"].append(out.saturated)
         self.saturated_steps += int(out.saturated)
@@ -250,10 +247,10 @@ class AgentNode(NodeBase):
         rtt = self.rtt_ms[-1] if self.rtt_ms and sel.source == buf.FRESH else float("nan")
         r["rtt_ms"].append(rtt)
         Kn = out.K_next
+        self._V_next = adaptive.lyapunov(Kn, self.spec.W, self.Gi)  # V_a(K_{t+1}): telemetry now, record next
         tel = AgentTelemetry(self.header(s0.step), s0.step * self.scn.dt, s0.x, x_ref, u_ref, out.u_m,
                              r["u_adapt"][-1], out.u, Kn, float(np.linalg.norm(Kn + self.spec.W)),
-                             adaptive.lyapunov(Kn, self.spec.W, self.Gi), sel.source, out.saturated,
-                             self.deadline_misses, rtt)
+                             self._V_next, sel.source, out.saturated, self.deadline_misses, rtt)
         self.tr.publish(self._k_tel, codec.encode(tel))
 
     def _finish(self) -> None:
@@ -261,7 +258,8 @@ class AgentNode(NodeBase):
             self.uplink.finish(self.state.step * self.scn.dt)
         self.rec["x"].append(self.state.x)
         self.rec["K"].append(self.state.K)
-        self.rec["V_a"].append(adaptive.lyapunov(self.state.K, self.spec.W, self.Gi))
+        self.rec["V_a"].append(self._V_next if self._V_next is not None
+                               else adaptive.lyapunov(self.state.K, self.spec.W, self.Gi))
         self._publish_obs(final=True)
         self.done = True
 

@@ -59,9 +59,7 @@ def agent_uplink(scn, agent_id: str, replay_dir=None):
         return None
     if replay_dir is not None:
         return _replay(replay_dir, f"{agent_id}/up")
-    from netem.link import links_for_agent
-
-    return links_for_agent(scn.links, agent_id, scn.cfg.seed)[0]
+    return Link(scn.links.resolve(agent_id)[0], scn.cfg.seed, f"{agent_id}/up")
 
 
 def coordinator_downlinks(scn, replay_dir=None) -> dict:
@@ -70,9 +68,7 @@ def coordinator_downlinks(scn, replay_dir=None) -> dict:
         return {}
     if replay_dir is not None:
         return {a.id: _replay(replay_dir, f"{a.id}/down") for a in scn.agents}
-    from netem.link import links_for_agent
-
-    return {a.id: links_for_agent(scn.links, a.id, scn.cfg.seed)[1] for a in scn.agents}
+    return {a.id: Link(scn.links.resolve(a.id)[1], scn.cfg.seed, f"{a.id}/down") for a in scn.agents}
 
 
 def save_traces(directory, senders) -> None:
