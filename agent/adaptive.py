@@ -36,9 +36,3 @@ def lyapunov(K: np.ndarray, W: np.ndarray, Gamma_inv: np.ndarray) -> float:
     """``V_a(K) = tr(K~^T Gamma^-1 K~)`` with ``K~ = K + W`` (needs the truth: plant side only)."""
     Kt = K + W
     return float(np.trace(Kt.T @ Gamma_inv @ Kt))
-
-
-def ua_bound(Gamma: np.ndarray, w_bound: float, delta_phi: float) -> float:
-    """Lemma 2: ``u^a_max = (sqrt(lmax/lmin) + 1) ||W||_F delta_phi``."""
-    lam = np.linalg.eigvalsh(Gamma)
-    return float((np.sqrt(lam[-1] / lam[0]) + 1.0) * w_bound * delta_phi)

@@ -9,7 +9,7 @@ import numpy as np
 from agent import adaptive
 from agent.plant import plant_step
 from cmda.models import Features, Model
-from cmda.scenario import Box
+from cmda.models import Box
 
 
 @dataclass(frozen=True)

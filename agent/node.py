@@ -19,11 +19,13 @@ import numpy as np
 from agent import adaptive
 from agent import buffer as buf
 from agent.core import AgentParams, AgentState, StepOutput, adaptive_component, initial_state, step
-from cmda import codec, keys
-from cmda.messages import AgentInfo, AgentTelemetry, Command, Envelope, Event, Observation
-from cmda.node import NodeBase, percentiles, save_record
-from cmda.scenario import Scenario
-from cmda.transport import InprocTransport, Transport
+from cmda.wire import codec, keys
+from cmda.wire.messages import AgentInfo, AgentTelemetry, Command, Envelope, Event, Observation
+from cmda.node.base import NodeBase
+from cmda.records import percentiles, save_record
+from cmda.scenario.schema import Scenario
+from cmda.transport.base import Transport
+from cmda.transport.inproc import InprocTransport
 
 
 class AgentNode(NodeBase):
@@ -72,7 +74,7 @@ class AgentNode(NodeBase):
         self._k_event = keys.telemetry(run_id, "event", agent_id)
         self.direct = isinstance(transport, InprocTransport)
         if uplink is not None:
-            from netem.runtime import LockstepSender, RealtimeSender
+            from cmda.transport.emulated import LockstepSender, RealtimeSender
 
             self.uplink = (RealtimeSender(uplink, lambda data: self.tr.publish(self._k_obs, data))
                            if clock == "realtime" else LockstepSender(uplink))
@@ -118,7 +120,7 @@ class AgentNode(NodeBase):
             return
         import io
 
-        from cmda.node import atomic_write_bytes
+        from cmda.records import atomic_write_bytes
 
         b = io.BytesIO()
         np.savez(b, step=self.state.step, x=self.state.x, K=self.state.K, last_u_m=self.last_u_m)
@@ -160,7 +162,7 @@ class AgentNode(NodeBase):
             self._publish_link_telemetry(s.step)
 
     def _publish_link_telemetry(self, step: int) -> None:
-        from netem.runtime import link_telemetry
+        from cmda.transport.emulated import link_telemetry
 
         self.tr.publish(self._k_link, codec.encode(link_telemetry(self.header(step), self.uplink)))
 
@@ -377,6 +379,6 @@ class AgentNode(NodeBase):
     def save(self, directory: Path) -> None:
         save_record(directory / f"agent-{self.sender}", self.arrays(), self.counters())
         if self.uplink is not None:
-            from netem.runtime import save_traces
+            from cmda.transport.emulated import save_traces
 
             save_traces(directory, [self.uplink])

@@ -31,8 +31,8 @@ import numpy as np
 
 from _machine import cpu_model  # benchmarks/ is on sys.path when a script runs
 
-from cmda import codec
-from cmda import messages as msg
+from cmda.wire import codec
+from cmda.wire import messages as msg
 
 try:
     import msgpack  # type: ignore[import-not-found]

@@ -35,8 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cmda import codec, keys
-from cmda import messages as msg
+from cmda.wire import codec, keys
+from cmda.wire import messages as msg
 from cmda.dashboard import Dashboard
 
 
@@ -92,8 +92,8 @@ def run_loop(steps: int, agents: list[str], work_n: int, dash: Dashboard | None,
 
 def real_run(scenario: str, steps: int, mode: str | None, tmp: str, tag: str) -> tuple[float, float, float]:
     """(wall s, process CPU s) of ``run_inproc`` with the dashboard as the bus observer, and close() s."""
-    from cmda.runner import run_inproc
-    from cmda.scenario import load_scenario
+    from cmda.harness.inproc import run_inproc
+    from cmda.scenario.schema import load_scenario
 
     scn = load_scenario(scenario)
     run_id = f"bench-real-{tag}"

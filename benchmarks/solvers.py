@@ -100,9 +100,9 @@ def machine() -> dict[str, Any]:
 
 
 def closed_loop(scenario: str, repeat: int, steps: int | None, log: Path) -> dict[str, Any]:
-    from cmda.runner import run_inproc
-    from cmda.scenario import load_scenario
-    from coordinator import core
+    from cmda.harness.inproc import run_inproc
+    from cmda.scenario.schema import load_scenario
+    from coordinator import controller as core
 
     scn = load_scenario(str(ROOT / scenario))
     statuses: collections.Counter[str] = collections.Counter()
@@ -159,7 +159,7 @@ def closed_loop(scenario: str, repeat: int, steps: int | None, log: Path) -> dic
 
 
 def _zenoh_run(scenario: str, steps: int, work: Path) -> dict[str, Any]:
-    from cmda.transport import free_port
+    from cmda.transport.base import free_port
 
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"

@@ -14,15 +14,13 @@ import time
 from pathlib import Path
 from typing import Any
 
+from cmda.commands.base import CliError
+
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
-class CliError(Exception):
-    """An error for the user: printed as one line, exit code 2."""
-
-
 def _load(path: str):
-    from cmda.scenario import ScenarioError, load_scenario
+    from cmda.scenario.schema import ScenarioError, load_scenario
 
     try:
         return load_scenario(path)
@@ -48,7 +46,7 @@ def _fresh_out(path: Path) -> None:
 def _execute(scn, scenario_path: Path, work: Path, *, mode: str, transport: str, clock: str, time_scale: float,
              steps: int | None, viewer: str, quiet: bool, zenoh_config: str | None,
              replay_links: str | None = None) -> dict[str, Any]:
-    from cmda import report
+    from cmda.harness import report
 
     adapt = mode == "adaptive"
     nodes = work / "nodes"
@@ -62,7 +60,7 @@ def _execute(scn, scenario_path: Path, work: Path, *, mode: str, transport: str,
                    file=sys.stderr, dynamic_ncols=True)
     try:
         if transport == "inproc":
-            from cmda.runner import RunFailed, run_inproc, save_nodes
+            from cmda.harness.inproc import RunFailed, run_inproc, save_nodes
 
             observer = None
             dash = None
@@ -87,7 +85,7 @@ def _execute(scn, scenario_path: Path, work: Path, *, mode: str, transport: str,
                     dash.close()
             save_nodes(run, nodes)
         else:
-            from cmda.launcher import Launch, LaunchFailed
+            from cmda.harness.launch import Launch, LaunchFailed
 
             launch = Launch(scenario_path, run_id, work, adapt=adapt, steps=steps, clock=clock,
                             time_scale=time_scale, viewer=viewer, zenoh_config=zenoh_config, seed=scn.cfg.seed,
@@ -130,7 +128,8 @@ def _sigterm_as_interrupt() -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from cmda import check, report
+    from cmda.harness import assumptions as check
+    from cmda.harness import report
 
     _sigterm_as_interrupt()
     scn = _load(args.scenario)
@@ -163,7 +162,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         if args.compare:
             for mode in modes:
                 report.write_outputs(work / mode, scn, results[mode]["traj"], results[mode]["metrics"], figures=False)
-            from cmda.figures import write_figures
+            from cmda.harness.figures import write_figures
 
             write_figures(work / "figures", scn, results["adaptive"]["traj"], baseline=results["baseline"]["traj"])
         else:
@@ -219,7 +218,7 @@ def _with_seed(scn, seed: int):
 
 
 def cmd_check(args: argparse.Namespace) -> int:
-    from cmda import check
+    from cmda.harness import assumptions as check
 
     scn = _load(args.scenario)
     rows = check.report(scn)
@@ -245,7 +244,7 @@ def _stop_event() -> threading.Event:
 
 
 def _transport(name: str, args: argparse.Namespace, *, listen_default: list[str] | None):
-    from cmda.transport import ZenohTransport
+    from cmda.transport.zenoh import ZenohTransport
 
     listen = args.listen or listen_default
     try:
@@ -266,7 +265,7 @@ def cmd_coordinator(args: argparse.Namespace) -> int:
     tr = _transport("coordinator", args,
                     listen_default=None if (args.connect or args.zenoh_config) else [DEFAULT_ENDPOINT])
     try:
-        from netem.runtime import coordinator_downlinks
+        from cmda.transport.emulated import coordinator_downlinks
 
         try:
             downlinks = coordinator_downlinks(scn, args.replay_links)
@@ -289,7 +288,7 @@ def cmd_coordinator(args: argparse.Namespace) -> int:
 
 def cmd_agent(args: argparse.Namespace) -> int:
     from agent.node import AgentNode
-    from cmda import keys
+    from cmda.wire import keys
 
     scn = _load(args.scenario)
     ids = [a.id for a in scn.agents]
@@ -301,7 +300,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     stop = _stop_event()
     tr = _transport(f"agent-{args.id}", args, listen_default=None)
     try:
-        from netem.runtime import agent_uplink
+        from cmda.transport.emulated import agent_uplink
 
         try:
             uplink = agent_uplink(scn, args.id, args.replay_links)
@@ -426,7 +425,7 @@ def parser() -> argparse.ArgumentParser:
     d.add_argument("--ready-file", help=argparse.SUPPRESS)
     d.set_defaults(fn=cmd_dashboard)
 
-    from cmda import sweep
+    from cmda.harness import sweep
 
     sweep.add_parser(sub)
     return ap

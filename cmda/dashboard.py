@@ -44,9 +44,9 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from cmda import codec, keys
-from cmda import messages as msg
-from cmda.transport import free_port
+from cmda.wire import codec, keys
+from cmda.wire import messages as msg
+from cmda.transport.base import free_port
 
 MODES = ("save", "serve", "spawn", "none")
 SOURCE_LABEL = "source (0 fresh, 1 plan, 2 fallback)"
@@ -727,7 +727,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    from cmda.transport import ZenohTransport
+    from cmda.transport.zenoh import ZenohTransport
 
     stop = threading.Event()
 

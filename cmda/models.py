@@ -83,6 +83,25 @@ class Features:
         return np.asarray(self.phi(x, t), dtype=float).reshape(self.q)
 
 
+@dataclass(frozen=True)
+class Box:
+    """An axis-aligned box ``{v : lo <= v <= hi}`` (constraint sets ``X``, ``U`` and their tightenings)."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+
+    def contains(self, v: np.ndarray, tol: float = 0.0) -> bool:
+        return bool(np.all(v >= self.lo - tol) and np.all(v <= self.hi + tol))
+
+    def distance_outside(self, v: np.ndarray) -> float:
+        """Euclidean distance from ``v`` to the box (0 inside)."""
+        return float(np.linalg.norm(np.maximum(self.lo - v, 0) + np.maximum(v - self.hi, 0)))
+
+    def clip(self, v: np.ndarray) -> np.ndarray:
+        return np.clip(v, self.lo, self.hi)
+
+
+
 # --------------------------------------------------------------------------- models
 
 

@@ -17,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from agent.adaptive import ua_bound
 from cmda.models import Features, Model
-from cmda.scenario import AgentSpec, Box, Scenario, TighteningAutoCfg, TighteningGivenCfg, as_box, as_matrix
+from cmda.models import Box
+from cmda.scenario.schema import AgentSpec, Scenario, TighteningAutoCfg, TighteningGivenCfg, as_box, as_matrix
 
 
 @dataclass(frozen=True)
@@ -63,6 +63,12 @@ class AgentDesign:
     @property
     def U_prime_empty(self) -> bool:
         return bool(np.any(self.U_prime.lo > self.U_prime.hi))
+
+
+def ua_bound(Gamma: np.ndarray, w_bound: float, delta_phi: float) -> float:
+    """Lemma 2: ``u^a_max = (sqrt(lmax/lmin) + 1) ||W||_F delta_phi``."""
+    lam = np.linalg.eigvalsh(Gamma)
+    return float((np.sqrt(lam[-1] / lam[0]) + 1.0) * w_bound * delta_phi)
 
 
 def _grid(box: Box, n: int) -> np.ndarray:

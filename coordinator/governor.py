@@ -20,7 +20,7 @@ import osqp
 import scipy.sparse as sp
 
 from cmda.models import Model
-from cmda.scenario import Box
+from cmda.models import Box
 
 FEAS_TOL = 1e-6
 

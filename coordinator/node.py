@@ -17,12 +17,14 @@ from typing import Any
 
 import numpy as np
 
-from cmda import codec, keys
-from cmda.messages import Command, CoordinatorTelemetry, DesignInfo, Envelope, Event, Observation
-from cmda.node import NodeBase, percentiles, save_record
-from cmda.scenario import Scenario
-from cmda.transport import InprocTransport, Transport
-from coordinator.core import AgentController
+from cmda.wire import codec, keys
+from cmda.wire.messages import Command, CoordinatorTelemetry, DesignInfo, Envelope, Event, Observation
+from cmda.node.base import NodeBase
+from cmda.records import percentiles, save_record
+from cmda.scenario.schema import Scenario
+from cmda.transport.base import Transport
+from cmda.transport.inproc import InprocTransport
+from coordinator.controller import AgentController
 from coordinator.design import AgentDesign, design_agent, nominal
 
 ROLE = "coordinator"
@@ -63,7 +65,7 @@ class CoordinatorNode(NodeBase):
         self.clock = clock
         self.downlinks: dict[str, Any] = {}
         if downlinks:
-            from netem.runtime import LockstepSender, RealtimeSender
+            from cmda.transport.emulated import LockstepSender, RealtimeSender
 
             for aid, link in downlinks.items():
                 k = keys.cmd(run_id, aid)
@@ -208,7 +210,7 @@ class CoordinatorNode(NodeBase):
             arrivals = link.fate(data, now, step)
             self.tr.publish(k, codec.encode(Envelope(self.header(step), link.name, arrivals,
                                                      data if arrivals.size else b"")))
-            from netem.runtime import link_telemetry
+            from cmda.transport.emulated import link_telemetry
 
             self.tr.publish(keys.telemetry(self.run_id, "link", f"{aid}-down"),
                             codec.encode(link_telemetry(self.header(step), link)))
@@ -281,6 +283,6 @@ class CoordinatorNode(NodeBase):
     def save(self, directory: Path) -> None:
         save_record(directory / "coordinator", self.arrays(), self.counters())
         if self.downlinks:
-            from netem.runtime import save_traces
+            from cmda.transport.emulated import save_traces
 
             save_traces(directory, list(self.downlinks.values()))

@@ -164,7 +164,7 @@ class TelemetryWatch:
     """Subscribes ``cmda/<run>/tel/agent/*`` and keeps the last step seen per agent."""
 
     def __init__(self, session: Any, run: str):
-        from cmda import keys
+        from cmda.wire import keys
 
         self.last: dict[str, int] = {}
         self.count: dict[str, int] = {}
@@ -174,8 +174,8 @@ class TelemetryWatch:
         self._sub = session.declare_subscriber(self.key, self._on)
 
     def _on(self, sample: Any) -> None:
-        from cmda import codec
-        from cmda.messages import AgentTelemetry
+        from cmda.wire import codec
+        from cmda.wire.messages import AgentTelemetry
 
         try:
             tel = codec.decode(sample.payload.to_bytes(), AgentTelemetry)
@@ -226,8 +226,8 @@ def load_npz(path: Path) -> dict[str, np.ndarray]:
 
 def traj_from_records(record_dir: Path) -> dict[str, np.ndarray]:
     """Merge hand-started node records the way ``cmda run`` does."""
-    from cmda import report
-    from cmda.scenario import load_scenario
+    from cmda.harness import report
+    from cmda.scenario.schema import load_scenario
 
     scn = load_scenario(SCENARIO)
     c_arr, _, agents = report.load_nodes(record_dir, scn)

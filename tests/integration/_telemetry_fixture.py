@@ -21,8 +21,8 @@ import time
 
 import numpy as np
 
-from cmda import codec, keys
-from cmda import messages as msg
+from cmda.wire import codec, keys
+from cmda.wire import messages as msg
 
 D, M = 2, 1          # state and input dimension of the synthetic agents
 T0 = 1_700_000_000.0  # fixed send_time origin: the stream is byte-for-byte reproducible
@@ -100,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--go-file", metavar="PATH", help="wait (at most 60 s) until PATH exists before publishing")
     p.add_argument("--out", required=True)
     args = p.parse_args(argv)
-    from cmda.transport import ZenohTransport
+    from cmda.transport.zenoh import ZenohTransport
 
     agents = args.agents.split(",")
     tr = ZenohTransport("fixture", listen=args.listen or None, connect=args.connect or None)

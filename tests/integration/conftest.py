@@ -26,7 +26,7 @@ import numpy as np
 import pytest
 
 from _runtime_helpers import SCENARIO, STEPS, Proc, TelemetryWatch, load_npz, run_cli
-from cmda.transport import free_port
+from cmda.transport.base import free_port
 
 
 @pytest.fixture
@@ -78,7 +78,7 @@ def zsession():
     """``zsession(connect_endpoint) -> zenoh.Session`` (cmda's defaults); closed at teardown."""
     import zenoh
 
-    from cmda.transport import zenoh_config
+    from cmda.transport.zenoh import zenoh_config
 
     sessions: list[Any] = []
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cmda.transport import free_port
+from cmda.transport.base import free_port
 
 ROOT = Path(__file__).resolve().parents[2]
 SCN = str(ROOT / "scenarios/wingrock.yaml")

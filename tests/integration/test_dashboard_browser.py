@@ -24,9 +24,9 @@ import numpy as np
 import pytest
 
 from cmda.dashboard import Dashboard
-from cmda.runner import run_inproc
-from cmda.scenario import load_scenario
-from cmda.transport import free_port
+from cmda.harness.inproc import run_inproc
+from cmda.scenario.schema import load_scenario
+from cmda.transport.base import free_port
 
 pytestmark = pytest.mark.integration
 

@@ -18,7 +18,7 @@ import pytest
 from rerun.chunk import RrdReader
 
 from cmda.dashboard import real_rerun_binary
-from cmda.transport import free_port
+from cmda.transport.base import free_port
 
 pytestmark = pytest.mark.integration
 

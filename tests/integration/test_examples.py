@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cmda import report
-from cmda.runner import run_inproc, save_nodes
-from cmda.scenario import load_scenario
+from cmda.harness import report
+from cmda.harness.inproc import run_inproc, save_nodes
+from cmda.scenario.schema import load_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 

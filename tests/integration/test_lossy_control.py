@@ -21,9 +21,9 @@ import numpy as np
 import pytest
 import yaml
 
-from cmda import report, sweep
-from cmda.runner import run_inproc
-from cmda.scenario import parse_scenario
+from cmda.harness import report, sweep
+from cmda.harness.inproc import run_inproc
+from cmda.scenario.schema import parse_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 LOSSY = ROOT / "scenarios" / "wingrock_lossy.yaml"

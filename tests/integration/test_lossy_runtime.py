@@ -81,8 +81,8 @@ def test_replay_without_traces_is_a_clear_error(tmp_path):
 def test_observation_policies_predict_and_hold():
     import yaml
 
-    from cmda.runner import run_inproc
-    from cmda.scenario import parse_scenario
+    from cmda.harness.inproc import run_inproc
+    from cmda.scenario.schema import parse_scenario
 
     data = yaml.safe_load(open(SCN))
     data["links"] = {"default": {"up": {"clock": "step", "loss": {"model": "bernoulli", "p": 0.4}},

@@ -170,8 +170,8 @@ def _compare(name: str, got: dict[str, np.ndarray], want: dict[str, np.ndarray],
 @pytest.mark.integration
 @pytest.mark.timeout(180)
 def test_coordinator_and_agents_in_separate_network_namespaces(netns_pair: NetnsPair, tmp_path: Path) -> None:
-    from cmda.runner import run_inproc
-    from cmda.scenario import load_scenario
+    from cmda.harness.inproc import run_inproc
+    from cmda.scenario.schema import load_scenario
 
     ns = netns_pair
     run_id = f"netns-{uuid.uuid4().hex[:10]}"

@@ -19,9 +19,9 @@ import numpy as np
 import psutil
 import pytest
 
-from cmda import codec, keys
-from cmda import messages as msg
-from cmda.transport import free_port
+from cmda.wire import codec, keys
+from cmda.wire import messages as msg
+from cmda.transport.base import free_port
 
 from _runtime_helpers import (
     ROOT,

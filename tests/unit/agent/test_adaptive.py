@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from agent import adaptive
+from coordinator.design import ua_bound
 
 FLOATS = st.floats(-10.0, 10.0, allow_nan=False, allow_infinity=False, width=64)
 
@@ -128,7 +129,7 @@ def test_lemma2_weight_error_and_adaptive_input_bounded_from_K0_zero(run):
     K = np.zeros((m, q))
     phis = scale * rng.standard_normal((300, q)) * rng.choice([0.0, 1.0, 10.0], size=(300, 1))
     delta_phi = float(np.max(np.linalg.norm(phis, axis=1)))
-    ua_max = adaptive.ua_bound(Gamma, float(np.linalg.norm(W)), delta_phi)
+    ua_max = ua_bound(Gamma, float(np.linalg.norm(W)), delta_phi)
     v_prev = adaptive.lyapunov(K, W, Gi)
     for phi in phis:
         x_pred = rng.standard_normal(B.shape[0])
@@ -246,10 +247,10 @@ def test_Va_non_increasing_at_the_boundary_lambda_max_two(prob):
     ],
 )
 def test_ua_bound_formula(Gamma, w, dphi, expected):
-    assert adaptive.ua_bound(Gamma, w, dphi) == pytest.approx(expected, rel=1e-12)
+    assert ua_bound(Gamma, w, dphi) == pytest.approx(expected, rel=1e-12)
 
 
 def test_ua_bound_scales_linearly_and_vanishes_without_disturbance():
     G = np.diag([0.3, 1.2])
-    assert adaptive.ua_bound(G, 0.0, 5.0) == 0.0
-    assert adaptive.ua_bound(G, 2.0, 3.0) == pytest.approx(6.0 * adaptive.ua_bound(G, 1.0, 1.0))
+    assert ua_bound(G, 0.0, 5.0) == 0.0
+    assert ua_bound(G, 2.0, 3.0) == pytest.approx(6.0 * ua_bound(G, 1.0, 1.0))

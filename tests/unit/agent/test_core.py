@@ -12,7 +12,7 @@ from hypothesis.extra import numpy as hnp
 from agent import adaptive, buffer
 from agent.core import AgentParams, AgentState, initial_state, step
 from cmda import models as M
-from cmda.scenario import Box
+from cmda.models import Box
 
 A_WR = np.array([[1.0, 0.05], [0.0, 1.0]])
 B_WR = np.array([[0.0], [0.05]])

@@ -13,8 +13,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from cmda import codec
-from cmda import messages as msg
+from cmda.wire import codec
+from cmda.wire import messages as msg
 
 ANY_FLOAT = st.floats(allow_nan=True, allow_infinity=True, width=64)
 ARRAYS = hnp.arrays(np.float64, hnp.array_shapes(min_dims=1, max_dims=3, min_side=0, max_side=4), elements=ANY_FLOAT)

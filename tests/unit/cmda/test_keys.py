@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cmda import keys
+from cmda.wire import keys
 
 
 def test_builders():

@@ -14,8 +14,8 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from cmda import scenario as S
-from cmda.scenario import ScenarioError, load_scenario, parse_scenario
+from cmda.scenario import schema as S
+from cmda.scenario.schema import ScenarioError, load_scenario, parse_scenario
 
 HERE = Path(__file__).parent
 DATA = HERE.parents[1] / "data" / "scenarios"

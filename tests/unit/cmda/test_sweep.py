@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 import yaml
 
-from cmda import cli, sweep
-from cmda.scenario import parse_scenario
+from cmda import cli
+from cmda.harness import sweep
+from cmda.scenario.schema import parse_scenario
 from netem.config import LinkConfig
 from netem.link import Link
 

@@ -10,7 +10,8 @@ import pytest
 import scipy.linalg
 
 from cmda import models as M
-from cmda.scenario import Box, parse_scenario
+from cmda.models import Box
+from cmda.scenario.schema import parse_scenario
 from coordinator import design as D
 
 WINGROCK = {

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from cmda import models as M
-from cmda.scenario import Box
+from cmda.models import Box
 from coordinator import governor as G
 
 A_WR = np.array([[1.0, 0.05], [0.0, 1.0]])

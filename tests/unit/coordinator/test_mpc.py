@@ -19,7 +19,7 @@ from hypothesis.extra import numpy as hnp
 from scipy.optimize import lsq_linear
 
 from cmda import models as M
-from cmda.scenario import Box
+from cmda.models import Box
 from coordinator import governor as G
 from coordinator import mpc as MPC
 

@@ -21,7 +21,7 @@ import typing
 
 import numpy as np
 
-from cmda import messages as msg
+from cmda.wire import messages as msg
 
 MAGIC = b"CM"
 _TYPE_ID = {cls: i + 1 for i, cls in enumerate(msg.MESSAGE_TYPES)}

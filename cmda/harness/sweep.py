@@ -44,7 +44,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
-from cmda.cli import CliError
+from cmda.commands.base import CliError
 
 POLICIES: dict[str, dict[str, Any]] = {
     "buffer": {"plan_buffer": True, "fallback": "hold"},
@@ -168,9 +168,9 @@ def run_metrics(data: dict[str, Any], *, adapt: bool = True, steps: int | None =
     """Run one variant in-process and reduce it to the sweep's numbers (no files written)."""
     import numpy as np
 
-    from cmda import report
-    from cmda.runner import RunFailed, run_inproc
-    from cmda.scenario import as_matrix, parse_scenario
+    from cmda.harness import report
+    from cmda.harness.inproc import RunFailed, run_inproc
+    from cmda.scenario.schema import as_matrix, parse_scenario
 
     t0 = time.perf_counter()
     scn = parse_scenario(data, f"<sweep {run_id}>")
@@ -511,7 +511,7 @@ def _fresh_out(path: Path) -> None:
 def _load_data(path: str) -> tuple[dict[str, Any], Any]:
     import yaml
 
-    from cmda.scenario import ScenarioError, load_scenario
+    from cmda.scenario.schema import ScenarioError, load_scenario
 
     try:
         scn = load_scenario(path)  # the one-line errors for a missing file or bad YAML / schema
@@ -522,8 +522,8 @@ def _load_data(path: str) -> tuple[dict[str, Any], Any]:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from cmda.node import atomic_write_bytes
-    from cmda.scenario import ScenarioError, parse_scenario
+    from cmda.records import atomic_write_bytes
+    from cmda.scenario.schema import ScenarioError, parse_scenario
 
     flags = parse_flags(args)
     data, scn = _load_data(args.scenario)

@@ -18,7 +18,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from cmda.transport import free_port
+from cmda.transport.base import free_port
 
 PR_SET_PDEATHSIG = 1
 
@@ -137,9 +137,9 @@ class Launch:
 
     def _watch_progress(self, endpoint: str, on_step):
         """Observe the agents' telemetry to report progress (an observer like the dashboard)."""
-        from cmda import codec, keys
-        from cmda.messages import AgentTelemetry
-        from cmda.transport import ZenohTransport
+        from cmda.wire import codec, keys
+        from cmda.wire.messages import AgentTelemetry
+        from cmda.transport.zenoh import ZenohTransport
 
         try:
             tr = ZenohTransport("launcher", listen=[], connect=[endpoint], config_file=self.zenoh_config)

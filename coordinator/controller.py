@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cmda.scenario import Scenario
+from cmda.scenario.schema import Scenario
 from coordinator.design import AgentDesign
 from coordinator.governor import Reference, solve_governor
 from coordinator.mpc import MpcResult, make_mpc

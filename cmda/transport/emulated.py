@@ -22,15 +22,15 @@ from typing import Callable
 
 import numpy as np
 
+from cmda.wire.messages import LinkTelemetry
 from netem.link import Link
+from netem.trace import ReplayLink, save_trace
 
 Publish = Callable[[bytes], None]
 
 
 def link_telemetry(header, sender):
-    """A :class:`cmda.messages.LinkTelemetry` from a sender's cheap counters."""
-    from cmda.messages import LinkTelemetry
-
+    """A :class:`cmda.wire.messages.LinkTelemetry` from a sender's cheap counters."""
     b = sender.link.brief()
     return LinkTelemetry(header, sender.name, b["sent"], b["delivered"], b["dropped"], b["duplicated"], b["in_flight"],
                          b["loss_rate"], b["last_delay"] * 1e3)
@@ -44,8 +44,6 @@ def trace_path(directory, name: str):
 
 
 def _replay(replay_dir, name: str):
-    from netem.trace import ReplayLink
-
     path = trace_path(replay_dir, name)
     if not path.exists():
         raise FileNotFoundError(f"--replay-links: expected a recorded trace {str(path)!r}, got no file")
@@ -72,8 +70,6 @@ def coordinator_downlinks(scn, replay_dir=None) -> dict:
 
 
 def save_traces(directory, senders) -> None:
-    from netem.trace import save_trace
-
     for snd in senders:
         if snd is not None:
             save_trace(trace_path(directory, snd.name), snd.link)

@@ -7,8 +7,8 @@ from pathlib import Path
 from typing import Callable
 
 from agent.node import AgentNode
-from cmda.scenario import Scenario
-from cmda.transport import InprocBus, InprocTransport
+from cmda.scenario.schema import Scenario
+from cmda.transport.inproc import InprocBus, InprocTransport
 from coordinator.node import CoordinatorNode
 
 
@@ -29,7 +29,7 @@ def run_inproc(scn: Scenario, run_id: str, *, adapt: bool = True, steps: int | N
     bus = InprocBus()
     if observer is not None:
         InprocTransport(bus, "observer").subscribe(f"cmda/{run_id}/tel/**", observer)
-    from netem.runtime import agent_uplink, coordinator_downlinks
+    from cmda.transport.emulated import agent_uplink, coordinator_downlinks
 
     coord = CoordinatorNode(scn, InprocTransport(bus, "coordinator"), run_id, adapt=adapt,
                             downlinks=coordinator_downlinks(scn, replay_links))

@@ -8,8 +8,8 @@ from typing import Any
 
 import numpy as np
 
-from cmda.node import atomic_write_bytes, load_record, percentiles
-from cmda.scenario import Scenario, as_matrix
+from cmda.records import atomic_write_bytes, load_record, percentiles
+from cmda.scenario.schema import Scenario, as_matrix
 
 LYAPUNOV_TOL = 1e-9
 
@@ -123,6 +123,6 @@ def write_outputs(out: Path, scn: Scenario, traj: dict[str, np.ndarray], metrics
     atomic_write_bytes(out / "trajectories.npz", buf.getvalue())
     atomic_write_bytes(out / "metrics.json", json.dumps(metrics, indent=2).encode())
     if figures:
-        from cmda.figures import write_figures
+        from cmda.harness.figures import write_figures
 
         write_figures(out / "figures", scn, traj, baseline=compare_with)

@@ -21,6 +21,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from cmda import models as M
+from cmda.models import Box
 
 try:  # the link section is owned by netem/
     from netem.config import LinksConfig
@@ -211,22 +212,6 @@ class ScenarioCfg(_Strict):
 
 
 # --------------------------------------------------------------------------- resolution
-
-
-@dataclass(frozen=True)
-class Box:
-    lo: np.ndarray
-    hi: np.ndarray
-
-    def contains(self, v: np.ndarray, tol: float = 0.0) -> bool:
-        return bool(np.all(v >= self.lo - tol) and np.all(v <= self.hi + tol))
-
-    def distance_outside(self, v: np.ndarray) -> float:
-        """Euclidean distance from ``v`` to the box (0 inside)."""
-        return float(np.linalg.norm(np.maximum(self.lo - v, 0) + np.maximum(v - self.hi, 0)))
-
-    def clip(self, v: np.ndarray) -> np.ndarray:
-        return np.clip(v, self.lo, self.hi)
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cmda.scenario import AgentSpec, Scenario
+from cmda.scenario.schema import AgentSpec, Scenario
 from coordinator.design import AgentDesign, design_agent, nominal, sample_points
 from coordinator.governor import GovernorInfeasible, solve_governor
 

@@ -1,50 +1,19 @@
-"""Shared node plumbing: message headers, decode-and-count, the inbox, recording to disk."""
+"""Node records on disk: what each node writes at the end of a run and the report reads.
+
+``save_record`` writes ``<path>.npz`` (arrays) and ``<path>.json`` (counters, events), each
+atomically (temporary file, then rename).
+"""
 
 from __future__ import annotations
 
+import io
 import json
 import os
-import queue
 import tempfile
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from cmda import codec
-from cmda.messages import PROTOCOL_VERSION, Header
-
-
-class NodeBase:
-    """Headers with a per-node sequence number; decoding that drops and counts bad input."""
-
-    def __init__(self, run_id: str, sender: str):
-        self.run_id, self.sender = run_id, sender
-        self.seq = 0
-        self.decode_errors = 0
-        self.events: list[dict[str, Any]] = []
-        self.inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
-
-    def header(self, step: int) -> Header:
-        self.seq += 1
-        return Header(PROTOCOL_VERSION, self.run_id, self.sender, self.seq, int(step), time.time())
-
-    def decode(self, payload: bytes, expect: type | None = None) -> Any | None:
-        try:
-            return codec.decode(payload, expect)
-        except codec.DecodeError as exc:
-            self.decode_errors += 1
-            if self.decode_errors <= 5:
-                self.log("warn", f"dropped an undecodable message ({exc})")
-            return None
-
-    def log(self, level: str, text: str) -> None:
-        self.events.append({"time": time.time(), "level": level, "text": text})
-
-    def enqueue(self, key: str, payload: bytes) -> None:
-        """Zenoh callback target: only enqueue, the node's thread does the work."""
-        self.inbox.put((key, payload))
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -62,8 +31,6 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
 
 def save_record(path: Path, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
     """One node's record: ``<path>.npz`` (arrays) and ``<path>.json`` (counters, events)."""
-    import io
-
     buf = io.BytesIO()
     np.savez(buf, **arrays)
     atomic_write_bytes(path.with_suffix(".npz"), buf.getvalue())

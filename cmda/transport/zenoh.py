@@ -1,0 +1,110 @@
+"""Eclipse Zenoh transport: the only module of cmda that imports ``zenoh``.
+
+Peer mode, multicast scouting off, explicit ``tcp/127.0.0.1:PORT`` endpoints by default.
+Zenoh callbacks only enqueue; the node's own thread does the work (a slow callback would
+stall the whole session).
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+from typing import Any
+
+from cmda.transport.base import Callback, LiveCallback, Transport
+
+
+def zenoh_config(*, listen: list[str] | None = None, connect: list[str] | None = None,
+                 config_file: str | None = None, mode: str = "peer", lease_ms: int = 2000) -> Any:
+    """Peer mode, multicast scouting off, loopback listening by default; a user file is honoured.
+
+    Values from ``config_file`` win over cmda's defaults, explicit ``listen``/``connect``
+    endpoints are added on top.
+    """
+    import zenoh
+
+    conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    user: set[str] = set()
+    if config_file:  # what the user's file sets: compare its values with zenoh's defaults
+        default = zenoh.Config()
+        for k, key in (("mode", "mode"), ("scouting", "scouting/multicast/enabled"), ("listen", "listen/endpoints"),
+                       ("connect", "connect/endpoints"), ("transport", "transport/link/tx/lease")):
+            if conf.get_json(key) != default.get_json(key):
+                user.add(k)
+    if "mode" not in user:
+        conf.insert_json5("mode", json.dumps(mode))
+    if "scouting" not in user:
+        conf.insert_json5("scouting/multicast/enabled", "false")
+    if "transport" not in user:
+        conf.insert_json5("transport/link/tx/lease", json.dumps(lease_ms))
+    if listen is not None:
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+    elif "listen" not in user:
+        conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(connect))
+    return conf
+
+
+class ZenohTransport(Transport):
+    def __init__(self, name: str, *, listen: list[str] | None = None, connect: list[str] | None = None,
+                 config_file: str | None = None):
+        import zenoh
+
+        self.name = name
+        self._z = zenoh
+        self.session = zenoh.open(zenoh_config(listen=listen, connect=connect, config_file=config_file))
+        self._pubs: dict[str, Any] = {}
+        self._handles: list[Any] = []
+        self._lock = threading.Lock()
+        self._closed = False
+
+    def publish(self, key: str, payload: bytes) -> None:
+        pub = self._pubs.get(key)
+        if pub is None:
+            with self._lock:
+                pub = self._pubs.get(key)
+                if pub is None:
+                    pub = self.session.declare_publisher(
+                        key, congestion_control=self._z.CongestionControl.BLOCK, express=True)
+                    self._pubs[key] = pub
+        pub.put(payload)
+
+    def subscribe(self, pattern: str, callback: Callback) -> Any:
+        def on_sample(s: Any) -> None:
+            callback(str(s.key_expr), s.payload.to_bytes())
+
+        h = self.session.declare_subscriber(pattern, on_sample)
+        self._handles.append(h)
+        return h
+
+    def declare_token(self, key: str) -> Any:
+        h = self.session.liveliness().declare_token(key)
+        self._handles.append(h)
+        return h
+
+    def watch_liveliness(self, pattern: str, callback: LiveCallback) -> Any:
+        z = self._z
+
+        def on_sample(s: Any) -> None:
+            callback(str(s.key_expr), s.kind == z.SampleKind.PUT)
+
+        h = self.session.liveliness().declare_subscriber(pattern, on_sample, history=True)
+        self._handles.append(h)
+        return h
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for h in reversed(self._handles):
+            try:
+                h.undeclare()
+            except Exception:  # noqa: BLE001 - already gone with the session
+                pass
+        for p in self._pubs.values():
+            try:
+                p.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+        self.session.close()
