@@ -23,24 +23,24 @@ from cmda.wire import codec, keys
 from cmda.wire.messages import AgentInfo, AgentTelemetry, Command, Envelope, Event, Observation
 from cmda.node.base import NodeBase
 from cmda.records import percentiles, save_record
-from cmda.scenario.schema import Scenario
+from cmda.scenario.experiment import Experiment
 from cmda.transport.base import Transport
 from cmda.transport.inproc import InprocTransport
 
 
 class AgentNode(NodeBase):
-    def __init__(self, scn: Scenario, agent_id: str, transport: Transport, run_id: str, *, adapt: bool = True,
+    def __init__(self, exp: Experiment, agent_id: str, transport: Transport, run_id: str, *, adapt: bool = True,
                  steps: int | None = None, clock: str = "lockstep", time_scale: float = 1.0,
                  uplink: Any = None, state_file: Path | None = None):
         super().__init__(run_id, agent_id)
-        self.scn, self.tr = scn, transport
-        spec = scn.agent(agent_id)
+        self.exp, self.tr = exp, transport
+        spec = exp.agent(agent_id)
         self.spec = spec
-        rt = scn.cfg.runtime
+        rt = exp.runtime
         self.fallback, self.use_buffer = rt.fallback, rt.plan_buffer
-        self.params = AgentParams(spec.model, spec.features, spec.W, spec.U, scn.Gamma, scn.cfg.adaptation.epsilon,
-                                  scn.dt, adapt)
-        self.steps = steps if steps is not None else scn.cfg.steps
+        self.params = AgentParams(spec.model, spec.features, spec.W, spec.U, exp.Gamma, exp.epsilon,
+                                  exp.dt, adapt)
+        self.steps = steps if steps is not None else exp.steps
         self.clock, self.time_scale = clock, time_scale
         self.state: AgentState = initial_state(spec.x0, spec.model.m, spec.features.q)
         self.state_file = Path(state_file) if state_file else None
@@ -133,7 +133,7 @@ class AgentNode(NodeBase):
 
     def publish_info(self) -> None:
         s = self.spec
-        info = AgentInfo(self.header(self.state.step), s.X.lo, s.X.hi, s.U.lo, s.U.hi, -s.W, self.scn.dt, self.steps)
+        info = AgentInfo(self.header(self.state.step), s.X.lo, s.X.hi, s.U.lo, s.U.hi, -s.W, self.exp.dt, self.steps)
         self.tr.publish(self._k_info, codec.encode(info))
 
     def event(self, level: str, text: str) -> None:
@@ -155,7 +155,7 @@ class AgentNode(NodeBase):
         elif self.clock == "realtime":
             self.uplink.send(data, s.step)
         else:
-            arrivals = self.uplink.fate(data, s.step * self.scn.dt, s.step)
+            arrivals = self.uplink.fate(data, s.step * self.exp.dt, s.step)
             env = Envelope(self.header(s.step), self.uplink.name, arrivals, data if arrivals.size else b"")
             self.tr.publish(self._k_obs, codec.encode(env))
         if self.uplink is not None and not final:
@@ -190,7 +190,7 @@ class AgentNode(NodeBase):
         if env.header.step != self.state.step:
             return
         t = self.state.step
-        now = (t + self.deadline_frac) * self.scn.dt
+        now = (t + self.deadline_frac) * self.exp.dt
         self.pending.sort(key=lambda p: (p[0], p[1]))
         due = [p for p in self.pending if p[0] <= now + 1e-12]
         self.pending = [p for p in self.pending if p[0] > now + 1e-12]
@@ -250,14 +250,14 @@ class AgentNode(NodeBase):
         r["rtt_ms"].append(rtt)
         Kn = out.K_next
         self._V_next = adaptive.lyapunov(Kn, self.spec.W, self.Gi)  # V_a(K_{t+1}): telemetry now, record next
-        tel = AgentTelemetry(self.header(s0.step), s0.step * self.scn.dt, s0.x, x_ref, u_ref, out.u_m,
+        tel = AgentTelemetry(self.header(s0.step), s0.step * self.exp.dt, s0.x, x_ref, u_ref, out.u_m,
                              r["u_adapt"][-1], out.u, Kn, float(np.linalg.norm(Kn + self.spec.W)),
                              self._V_next, sel.source, out.saturated, self.deadline_misses, rtt)
         self.tr.publish(self._k_tel, codec.encode(tel))
 
     def _finish(self) -> None:
         if self.uplink is not None:
-            self.uplink.finish(self.state.step * self.scn.dt)
+            self.uplink.finish(self.state.step * self.exp.dt)
         self.rec["x"].append(self.state.x)
         self.rec["K"].append(self.state.K)
         self.rec["V_a"].append(self._V_next if self._V_next is not None
@@ -269,7 +269,7 @@ class AgentNode(NodeBase):
 
     def run(self, *, coordinator_timeout: float | None = None) -> None:
         """Drive the node from its inbox (Zenoh): lockstep or realtime."""
-        timeout = coordinator_timeout or self.scn.cfg.runtime.coordinator_timeout
+        timeout = coordinator_timeout or self.exp.runtime.coordinator_timeout
         if self.clock == "realtime":
             return self._run_realtime(timeout)
         self.start()
@@ -312,8 +312,8 @@ class AgentNode(NodeBase):
 
     def _run_realtime(self, timeout: float) -> None:
         """Tick on the wall clock at ``dt / time_scale``; a late command is a deadline miss."""
-        period = self.scn.dt / self.time_scale
-        deadline = self.scn.cfg.runtime.deadline * period
+        period = self.exp.dt / self.time_scale
+        deadline = self.exp.runtime.deadline * period
         self.start()
         # step 0 waits for the first command (the coordinator solves the governor at join)
         while not self.done and self.state.step == 0:
@@ -363,7 +363,7 @@ class AgentNode(NodeBase):
         r = self.rec
         T = len(r["u"])
         out = {k: np.asarray(v, dtype=float) for k, v in r.items()}
-        out["t"] = (np.arange(T + 1) + (self.resumed_from or 0)) * self.scn.dt
+        out["t"] = (np.arange(T + 1) + (self.resumed_from or 0)) * self.exp.dt
         out["source"] = np.asarray(r["source"], dtype=np.int8)
         out["saturated"] = np.asarray(r["saturated"], dtype=bool)
         return out

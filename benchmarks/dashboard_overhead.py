@@ -93,20 +93,20 @@ def run_loop(steps: int, agents: list[str], work_n: int, dash: Dashboard | None,
 def real_run(scenario: str, steps: int, mode: str | None, tmp: str, tag: str) -> tuple[float, float, float]:
     """(wall s, process CPU s) of ``run_inproc`` with the dashboard as the bus observer, and close() s."""
     from cmda.harness.inproc import run_inproc
-    from cmda.scenario.schema import load_scenario
+    from cmda.scenario.load import load_experiment
 
-    scn = load_scenario(scenario)
+    exp = load_experiment(scenario)
     run_id = f"bench-real-{tag}"
     dash = None
     if mode is not None:
         dash = Dashboard(run_id, mode=mode, rrd_path=str(Path(tmp) / f"real-{tag}.rrd"), web_viewer=False, quiet=True)
     t0, c0 = time.perf_counter(), time.process_time()
-    run_inproc(scn, run_id, steps=steps, observer=dash.handle if dash is not None else None)
+    run_inproc(exp, run_id, steps=steps, observer=dash.handle if dash is not None else None)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     t0 = time.perf_counter()
     if dash is not None:
         dash.close()
-        assert dash.dropped == 0 and dash.samples.get("agent", 0) == steps * len(scn.agents), dash.samples
+        assert dash.dropped == 0 and dash.samples.get("agent", 0) == steps * len(exp.agents), dash.samples
     return wall, cpu, time.perf_counter() - t0
 
 

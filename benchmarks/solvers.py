@@ -101,10 +101,10 @@ def machine() -> dict[str, Any]:
 
 def closed_loop(scenario: str, repeat: int, steps: int | None, log: Path) -> dict[str, Any]:
     from cmda.harness.inproc import run_inproc
-    from cmda.scenario.schema import load_scenario
+    from cmda.scenario.load import load_experiment
     from coordinator import controller as core
 
-    scn = load_scenario(str(ROOT / scenario))
+    exp = load_experiment(str(ROOT / scenario))
     statuses: collections.Counter[str] = collections.Counter()
     iters: list[int] = []
     cpu_by_ctrl: dict[tuple[int, str], list[float]] = collections.defaultdict(list)
@@ -132,7 +132,7 @@ def closed_loop(scenario: str, repeat: int, steps: int | None, log: Path) -> dic
             for r in range(repeat):
                 current[0] = r
                 t0 = time.perf_counter()
-                run = run_inproc(scn, f"bench-{r}", steps=steps)
+                run = run_inproc(exp, f"bench-{r}", steps=steps)
                 wall.append(time.perf_counter() - t0)
                 for s in run.coordinator.served.values():
                     solve += s.solve_ms[1:]
@@ -145,9 +145,9 @@ def closed_loop(scenario: str, repeat: int, steps: int | None, log: Path) -> dic
     cpu = [v for vs in cpu_by_ctrl.values() for v in vs[1:]]  # without the first (cold) solve, like solve_ms
     nan_warnings = sum(1 for line in log.read_text(errors="replace").splitlines() if "NaN detected" in line)
     n = len(solve) + len(first)
-    return {"scenario": scenario, "agents": [a.id for a in scn.agents], "steps": steps or scn.cfg.steps,
-            "repeat": repeat, "mpc_horizon": scn.cfg.mpc.horizon, "dt": scn.dt,
-            "solver": "LinearTrackingMPC (OSQP)" if scn.agents[0].model.linear else "NonlinearTrackingMPC (IPOPT)",
+    return {"scenario": scenario, "agents": [a.id for a in exp.agents], "steps": steps or exp.steps,
+            "repeat": repeat, "mpc_horizon": exp.agents[0].mpc.horizon, "dt": exp.dt,
+            "solver": "LinearTrackingMPC (OSQP)" if exp.agents[0].model.linear else "NonlinearTrackingMPC (IPOPT)",
             "solve_ms": stats(solve), "command_cpu_ms": stats(cpu), "step_ms": stats(step_ms), "first_solve_ms": stats(first),
             "governor_ms": stats(gov), "failures": failures, "solves": n,
             "failure_rate": failures / n if n else None, "statuses": dict(statuses),

@@ -20,10 +20,11 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
 def _load(path: str):
-    from cmda.scenario.schema import ScenarioError, load_scenario
+    from cmda.scenario.errors import ScenarioError
+    from cmda.scenario.load import load_experiment
 
     try:
-        return load_scenario(path)
+        return load_experiment(path)
     except ScenarioError as exc:
         raise CliError(str(exc)) from None
 
@@ -43,20 +44,20 @@ def _fresh_out(path: Path) -> None:
 # --------------------------------------------------------------------------- run
 
 
-def _execute(scn, scenario_path: Path, work: Path, *, mode: str, transport: str, clock: str, time_scale: float,
+def _execute(exp, scenario_path: Path, work: Path, *, mode: str, transport: str, clock: str, time_scale: float,
              steps: int | None, viewer: str, quiet: bool, zenoh_config: str | None,
              replay_links: str | None = None) -> dict[str, Any]:
     from cmda.harness import report
 
     adapt = mode == "adaptive"
     nodes = work / "nodes"
-    run_id = _run_id(f"{scn.name}-{mode}-{os.getpid()}-{int(time.time())}")
-    total = steps if steps is not None else scn.cfg.steps
+    run_id = _run_id(f"{exp.name}-{mode}-{os.getpid()}-{int(time.time())}")
+    total = steps if steps is not None else exp.steps
     bar = None
     if not quiet:
         from tqdm import tqdm
 
-        bar = tqdm(total=total, desc=f"{scn.name} ({mode}, {transport})", unit="step", leave=True,
+        bar = tqdm(total=total, desc=f"{exp.name} ({mode}, {transport})", unit="step", leave=True,
                    file=sys.stderr, dynamic_ncols=True)
     try:
         if transport == "inproc":
@@ -76,7 +77,7 @@ def _execute(scn, scenario_path: Path, work: Path, *, mode: str, transport: str,
                     bar.refresh()
 
             try:
-                run = run_inproc(scn, run_id, adapt=adapt, steps=steps, observer=observer, progress=progress,
+                run = run_inproc(exp, run_id, adapt=adapt, steps=steps, observer=observer, progress=progress,
                                  replay_links=Path(replay_links) if replay_links else None)
             except (RunFailed, FileNotFoundError) as exc:
                 raise CliError(str(exc)) from None
@@ -88,7 +89,7 @@ def _execute(scn, scenario_path: Path, work: Path, *, mode: str, transport: str,
             from cmda.harness.launch import Launch, LaunchFailed
 
             launch = Launch(scenario_path, run_id, work, adapt=adapt, steps=steps, clock=clock,
-                            time_scale=time_scale, viewer=viewer, zenoh_config=zenoh_config, seed=scn.cfg.seed,
+                            time_scale=time_scale, viewer=viewer, zenoh_config=zenoh_config, seed=exp.seed,
                             replay_links=replay_links, keep_viewer=not quiet and sys.stdin.isatty())
             progress_step = [0]
 
@@ -101,7 +102,7 @@ def _execute(scn, scenario_path: Path, work: Path, *, mode: str, transport: str,
                     bar.refresh()
 
             try:
-                launch.run([a.id for a in scn.agents], on_progress=tick, on_step=None if quiet else on_step)
+                launch.run([a.id for a in exp.agents], on_progress=tick, on_step=None if quiet else on_step)
             except LaunchFailed as exc:
                 raise CliError(f"run failed: {exc}") from None
         if bar is not None:
@@ -110,11 +111,11 @@ def _execute(scn, scenario_path: Path, work: Path, *, mode: str, transport: str,
     finally:
         if bar is not None:
             bar.close()
-    c_arr, c_meta, agents = report.load_nodes(nodes, scn)
+    c_arr, c_meta, agents = report.load_nodes(nodes, exp)
     if c_meta.get("failed"):
         raise CliError(f"run failed: {c_meta['failed']}")
-    traj = report.merge(scn, c_arr, agents)
-    met = report.build_metrics(scn, mode, transport, clock, traj, c_meta, agents)
+    traj = report.merge(exp, c_arr, agents)
+    met = report.build_metrics(exp, mode, transport, clock, traj, c_meta, agents)
     return {"traj": traj, "metrics": met}
 
 
@@ -132,20 +133,20 @@ def cmd_run(args: argparse.Namespace) -> int:
     from cmda.harness import report
 
     _sigterm_as_interrupt()
-    scn = _load(args.scenario)
+    exp = _load(args.scenario)
     if args.seed is not None:
-        scn = _with_seed(scn, args.seed)
-    out = Path(args.out) if args.out else Path("runs") / f"{scn.name}-{_dt.datetime.now():%Y%m%d-%H%M%S}"
+        exp = _with_seed(exp, args.seed)
+    out = Path(args.out) if args.out else Path("runs") / f"{exp.name}-{_dt.datetime.now():%Y%m%d-%H%M%S}"
     _fresh_out(out)
     if args.transport == "inproc" and args.clock == "realtime":
         raise CliError("--clock realtime: expected --transport zenoh (the in-process runner is lockstep), got inproc")
-    rows = check.report(scn)
+    rows = check.report(exp)
     if not args.quiet:
-        print(f"cmda: scenario {scn.name} ({scn.source}): assumptions", file=sys.stderr)
+        print(f"cmda: scenario {exp.name} ({exp.source}): assumptions", file=sys.stderr)
         print(check.format_rows(rows), file=sys.stderr)
     if not check.runnable(rows):
         bad = [r.detail for r in rows if r.name == "governor feasible" and not r.holds]
-        raise CliError(f"{scn.source}: governor: {bad[0]}")
+        raise CliError(f"{exp.source}: governor: {bad[0]}")
     modes = ["adaptive", "baseline"] if args.compare else (["baseline"] if args.no_adapt else ["adaptive"])
     work = out.with_name(out.name + ".partial")
     if work.exists():
@@ -155,19 +156,19 @@ def cmd_run(args: argparse.Namespace) -> int:
         results = {}
         for mode in modes:
             sub = work / mode if args.compare else work
-            results[mode] = _execute(scn, Path(args.scenario), sub, mode=mode, transport=args.transport,
+            results[mode] = _execute(exp, Path(args.scenario), sub, mode=mode, transport=args.transport,
                                      clock=args.clock, time_scale=args.time_scale, steps=args.steps,
                                      viewer=args.viewer, quiet=args.quiet, zenoh_config=args.zenoh_config,
                                      replay_links=_replay_dir(args, mode))
         if args.compare:
             for mode in modes:
-                report.write_outputs(work / mode, scn, results[mode]["traj"], results[mode]["metrics"], figures=False)
+                report.write_outputs(work / mode, exp, results[mode]["traj"], results[mode]["metrics"], figures=False)
             from cmda.harness.figures import write_figures
 
-            write_figures(work / "figures", scn, results["adaptive"]["traj"], baseline=results["baseline"]["traj"])
+            write_figures(work / "figures", exp, results["adaptive"]["traj"], baseline=results["baseline"]["traj"])
         else:
             r = results[modes[0]]
-            report.write_outputs(work, scn, r["traj"], r["metrics"])
+            report.write_outputs(work, exp, r["traj"], r["metrics"])
     except BaseException:
         failed = out.with_name(out.name + ".failed")
         if failed.exists():
@@ -208,10 +209,10 @@ def _replay_dir(args: argparse.Namespace, mode: str) -> str | None:
     raise CliError(f"--replay-links: expected a run directory with recorded link traces, got {str(base)!r}")
 
 
-def _with_seed(scn, seed: int):
-    from dataclasses import replace
+def _with_seed(exp, seed: int):
+    from cmda.scenario.experiment import with_seed
 
-    return replace(scn, cfg=scn.cfg.model_copy(update={"seed": seed}))
+    return with_seed(exp, seed)
 
 
 # --------------------------------------------------------------------------- check
@@ -220,9 +221,9 @@ def _with_seed(scn, seed: int):
 def cmd_check(args: argparse.Namespace) -> int:
     from cmda.harness import assumptions as check
 
-    scn = _load(args.scenario)
-    rows = check.report(scn)
-    print(f"scenario {scn.name} ({scn.source}):")
+    exp = _load(args.scenario)
+    rows = check.report(exp)
+    print(f"scenario {exp.name} ({exp.source}):")
     print(check.format_rows(rows))
     ok = sum(1 for r in rows if r.holds)
     print(f"{ok} of {len(rows)} checks hold; {'runnable' if check.runnable(rows) else 'NOT runnable'}")
@@ -256,10 +257,10 @@ def _transport(name: str, args: argparse.Namespace, *, listen_default: list[str]
 def cmd_coordinator(args: argparse.Namespace) -> int:
     from coordinator.node import CoordinatorNode
 
-    scn = _load(args.scenario)
+    exp = _load(args.scenario)
     if args.seed is not None:
-        scn = _with_seed(scn, args.seed)
-    run_id = _run_id(args.run_id or scn.name)
+        exp = _with_seed(exp, args.seed)
+    run_id = _run_id(args.run_id or exp.name)
     stop = _stop_event()
     # by hand, the coordinator listens on tcp/127.0.0.1:7447 unless told where (or given a config)
     tr = _transport("coordinator", args,
@@ -268,11 +269,11 @@ def cmd_coordinator(args: argparse.Namespace) -> int:
         from cmda.transport.emulated import coordinator_downlinks
 
         try:
-            downlinks = coordinator_downlinks(scn, args.replay_links)
+            downlinks = coordinator_downlinks(exp, args.replay_links)
         except FileNotFoundError as exc:
             raise CliError(str(exc)) from None
-        node = CoordinatorNode(scn, tr, run_id, adapt=not args.no_adapt, downlinks=downlinks, clock=args.clock)
-        print(f"coordinator: run {run_id}, serving {[a.id for a in scn.agents]}", flush=True)
+        node = CoordinatorNode(exp, tr, run_id, adapt=not args.no_adapt, downlinks=downlinks, clock=args.clock)
+        print(f"coordinator: run {run_id}, serving {[a.id for a in exp.agents]}", flush=True)
         node.run(stop)
         if args.record_dir:
             node.save(Path(args.record_dir))
@@ -290,23 +291,23 @@ def cmd_agent(args: argparse.Namespace) -> int:
     from agent.node import AgentNode
     from cmda.wire import keys
 
-    scn = _load(args.scenario)
-    ids = [a.id for a in scn.agents]
+    exp = _load(args.scenario)
+    ids = [a.id for a in exp.agents]
     if args.id not in ids:
         raise CliError(f"--id: expected one of {ids}, got {args.id!r}")
     if args.seed is not None:
-        scn = _with_seed(scn, args.seed)
-    run_id = _run_id(args.run_id or scn.name)
+        exp = _with_seed(exp, args.seed)
+    run_id = _run_id(args.run_id or exp.name)
     stop = _stop_event()
     tr = _transport(f"agent-{args.id}", args, listen_default=None)
     try:
         from cmda.transport.emulated import agent_uplink
 
         try:
-            uplink = agent_uplink(scn, args.id, args.replay_links)
+            uplink = agent_uplink(exp, args.id, args.replay_links)
         except FileNotFoundError as exc:
             raise CliError(str(exc)) from None
-        node = AgentNode(scn, args.id, tr, run_id, adapt=not args.no_adapt, steps=args.steps, clock=args.clock,
+        node = AgentNode(exp, args.id, tr, run_id, adapt=not args.no_adapt, steps=args.steps, clock=args.clock,
                          time_scale=args.time_scale, uplink=uplink, state_file=args.state_file)
         try:
             if node.resume():

@@ -10,7 +10,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cmda.scenario.schema import Scenario
 from coordinator.design import AgentDesign
 from coordinator.governor import Reference, solve_governor
 from coordinator.mpc import MpcResult, make_mpc
@@ -25,8 +24,8 @@ class CommandPlan:
 
 
 class AgentController:
-    def __init__(self, scn: Scenario, design: AgentDesign, *, adapt: bool = True):
-        self.scn, self.design, self.adapt = scn, design, adapt
+    def __init__(self, design: AgentDesign, *, adapt: bool = True):
+        self.design, self.adapt = design, adapt
         self.agent = design.agent
         self.ref: Reference | None = None
         self.mpc = None
@@ -34,13 +33,11 @@ class AgentController:
 
     def join(self, x0: np.ndarray) -> Reference:
         """Solve the reference governor from the state the agent reports (raises GovernorInfeasible)."""
-        cfg = self.scn.cfg
-        d = self.design
-        self.ref = solve_governor(self.agent.model, np.asarray(x0, float), self.agent.x_e, self.agent.u_e,
-                                  cfg.governor.horizon, d.Q_gov, d.R_gov, d.X_r, d.U_r,
-                                  max_horizon=cfg.governor.max_horizon)
-        self.mpc = make_mpc(self.agent.model, self.ref, cfg.mpc.horizon, d.Q_mpc, d.R_mpc, d.Qf, cfg.mpc.beta,
-                            self.agent.U, cfg.mpc.max_iter)
+        d, a = self.design, self.agent
+        self.ref = solve_governor(a.model, np.asarray(x0, float), a.x_e, a.u_e, a.governor.horizon, d.Q_gov, d.R_gov,
+                                  d.X_r, d.U_r, max_horizon=a.governor.max_horizon)
+        self.mpc = make_mpc(a.model, self.ref, a.mpc.horizon, d.Q_mpc, d.R_mpc, d.Qf, a.mpc.beta, a.U,
+                            a.mpc.max_iter)
         return self.ref
 
     def command(self, step: int, x: np.ndarray, u_a: np.ndarray) -> CommandPlan:

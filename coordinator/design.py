@@ -17,9 +17,16 @@ from typing import Any
 
 import numpy as np
 
-from cmda.models import Features, Model
-from cmda.models import Box
-from cmda.scenario.schema import AgentSpec, Scenario, TighteningAutoCfg, TighteningGivenCfg, as_box, as_matrix
+from cmda.models import Box, Features, Model
+from cmda.scenario.experiment import (
+    AgentSpec,
+    AutoTightening,
+    Experiment,
+    GivenTightening,
+    GovernorSettings,
+    MpcSettings,
+    Tightening,
+)
 
 
 @dataclass(frozen=True)
@@ -36,11 +43,14 @@ class NominalAgent:
     u_e: np.ndarray
     w_bound: float
     x0: np.ndarray  # the scenario's initial state (the coordinator uses the reported one)
+    mpc: MpcSettings
+    governor: GovernorSettings
+    tightening: Tightening
 
 
 def nominal(spec: AgentSpec) -> NominalAgent:
     return NominalAgent(spec.id, spec.index, spec.model, spec.features, spec.X, spec.U, spec.x_e, spec.u_e,
-                        spec.w_bound, spec.x0)
+                        spec.w_bound, spec.x0, spec.mpc, spec.governor, spec.tightening)
 
 
 @dataclass(frozen=True)
@@ -108,37 +118,31 @@ def input_gain_bound(model: Model, X: Box, U: Box) -> float:
     return best
 
 
-def design_agent(scn: Scenario, spec: AgentSpec | NominalAgent) -> AgentDesign:
+def design_agent(exp: Experiment, spec: AgentSpec | NominalAgent) -> AgentDesign:
     a = spec if isinstance(spec, NominalAgent) else nominal(spec)
-    cfg = scn.cfg
-    src = scn.source
-    d, m = a.model.d, a.model.m
-    Q_mpc = as_matrix(cfg.mpc.Q, d, d, "mpc.Q", src)
-    R_mpc = as_matrix(cfg.mpc.R, m, m, "mpc.R", src)
-    Q_gov = as_matrix(cfg.governor.Q, d, d, "governor.Q", src)
-    R_gov = as_matrix(cfg.governor.R, m, m, "governor.R", src)
-    delta_phi = feature_bound(a.features, a.X, cfg.steps * cfg.dt)
+    Q_mpc, R_mpc = a.mpc.Q, a.mpc.R
+    Q_gov, R_gov = a.governor.Q, a.governor.R
+    delta_phi = feature_bound(a.features, a.X, exp.steps * exp.dt)
     delta_g = input_gain_bound(a.model, a.X, a.U)
-    lam = np.linalg.eigvalsh(scn.Gamma)
-    ua_max = ua_bound(scn.Gamma, a.w_bound, delta_phi)
+    lam = np.linalg.eigvalsh(exp.Gamma)
+    ua_max = ua_bound(exp.Gamma, a.w_bound, delta_phi)
     w_prime = delta_g * float(np.sqrt(lam[-1] / lam[0])) * a.w_bound * delta_phi
     U_prime = Box(a.U.lo + ua_max, a.U.hi - ua_max)
-    info: dict[str, Any] = {"mode": cfg.tightening.mode}
-    if cfg.mpc.Qf == "lqr":
+    info: dict[str, Any] = {"mode": a.tightening.mode}
+    if a.mpc.Qf is None:
         from coordinator.tightening import lqr_gain
 
         _, Qf = lqr_gain(a.model.A, a.model.B, Q_mpc, R_mpc)
     else:
-        Qf = as_matrix(cfg.mpc.Qf, d, d, "mpc.Qf", src)
-    t = cfg.tightening
-    if isinstance(t, TighteningGivenCfg):
-        X_r = as_box(t.x, d, "tightening.x", src)
-        U_r = as_box(t.u, m, "tightening.u", src)
-    elif isinstance(t, TighteningAutoCfg):
+        Qf = a.mpc.Qf
+    t = a.tightening
+    if isinstance(t, GivenTightening):
+        X_r, U_r = t.X_r, t.U_r
+    elif isinstance(t, AutoTightening):
         from coordinator.tightening import lqr_gain, tighten_box
 
-        Qt = as_matrix(t.Q, d, d, "tightening.Q", src) if t.Q is not None else Q_mpc
-        Rt = as_matrix(t.R, m, m, "tightening.R", src) if t.R is not None else R_mpc
+        Qt = t.Q if t.Q is not None else Q_mpc
+        Rt = t.R if t.R is not None else R_mpc
         K_anc, _ = lqr_gain(a.model.A, a.model.B, Qt, Rt)
         if np.any(U_prime.lo > U_prime.hi):  # Lemma 2 fails: nothing left to tighten
             return AgentDesign(a, delta_phi, delta_g, ua_max, w_prime, U_prime, Box(a.X.lo, a.X.hi), U_prime, Qf,
@@ -151,3 +155,8 @@ def design_agent(scn: Scenario, spec: AgentSpec | NominalAgent) -> AgentDesign:
     else:  # none: X_r = X, U_r = U'
         X_r, U_r = a.X, U_prime
     return AgentDesign(a, delta_phi, delta_g, ua_max, w_prime, U_prime, X_r, U_r, Qf, Q_mpc, R_mpc, Q_gov, R_gov, info)
+
+
+def design_all(exp: Experiment) -> dict[str, AgentDesign]:
+    """Every agent's design, from nominal information only (computed once per process)."""
+    return {a.id: design_agent(exp, nominal(a)) for a in exp.agents}

@@ -21,11 +21,11 @@ from cmda.wire import codec, keys
 from cmda.wire.messages import Command, CoordinatorTelemetry, DesignInfo, Envelope, Event, Observation
 from cmda.node.base import NodeBase
 from cmda.records import percentiles, save_record
-from cmda.scenario.schema import Scenario
+from cmda.scenario.experiment import Experiment
 from cmda.transport.base import Transport
 from cmda.transport.inproc import InprocTransport
 from coordinator.controller import AgentController
-from coordinator.design import AgentDesign, design_agent, nominal
+from coordinator.design import AgentDesign, design_all
 
 ROLE = "coordinator"
 
@@ -54,13 +54,13 @@ class _Served:
 
 
 class CoordinatorNode(NodeBase):
-    def __init__(self, scn: Scenario, transport: Transport, run_id: str, *, adapt: bool = True,
+    def __init__(self, exp: Experiment, transport: Transport, run_id: str, *, adapt: bool = True,
                  designs: dict[str, AgentDesign] | None = None, downlinks: dict[str, Any] | None = None,
                  clock: str = "lockstep"):
         super().__init__(run_id, ROLE)
-        self.scn, self.tr, self.adapt = scn, transport, adapt
-        self.designs = designs or {a.id: design_agent(scn, nominal(a)) for a in scn.agents}
-        self.served = {aid: _Served(AgentController(scn, d, adapt=adapt)) for aid, d in self.designs.items()}
+        self.exp, self.tr, self.adapt = exp, transport, adapt
+        self.designs = designs or design_all(exp)
+        self.served = {aid: _Served(AgentController(d, adapt=adapt)) for aid, d in self.designs.items()}
         self.direct = isinstance(transport, InprocTransport)
         self.clock = clock
         self.downlinks: dict[str, Any] = {}
@@ -145,7 +145,7 @@ class CoordinatorNode(NodeBase):
             return
         s.observations_missed += 1
         a = s.ctrl.agent
-        if self.scn.cfg.runtime.observation_policy == "hold":
+        if self.exp.runtime.observation_policy == "hold":
             x_pred = s.x_hat  # solve on the last known state
         else:  # predict: the nominal model with the MPC component the agent applied if our last command
             # arrived; u^a is taken to cancel the disturbance, as in the MPC's own prediction
@@ -159,7 +159,7 @@ class CoordinatorNode(NodeBase):
             s.done = True
             link = self.downlinks.get(aid)
             if link is not None:
-                link.finish(obs.header.step * self.scn.dt)
+                link.finish(obs.header.step * self.exp.dt)
             return
         step = obs.header.step
         restarted = obs.header.seq < s.last_seq  # a new incarnation of the agent (sequence restarted)
@@ -206,7 +206,7 @@ class CoordinatorNode(NodeBase):
         elif self.clock == "realtime":
             link.send(data, step)
         else:
-            now = step * self.scn.dt if arrival is None else max(step * self.scn.dt, arrival)
+            now = step * self.exp.dt if arrival is None else max(step * self.exp.dt, arrival)
             arrivals = link.fate(data, now, step)
             self.tr.publish(k, codec.encode(Envelope(self.header(step), link.name, arrivals,
                                                      data if arrivals.size else b"")))

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cmda.scenario.schema import AgentSpec, Scenario
+from cmda.scenario.experiment import AgentSpec, Experiment
 from coordinator.design import AgentDesign, design_agent, nominal, sample_points
 from coordinator.governor import GovernorInfeasible, solve_governor
 
@@ -54,9 +54,9 @@ def lipschitz_estimates(spec: AgentSpec) -> tuple[float, float]:
     return Lf, Lg
 
 
-def agent_rows(scn: Scenario, spec: AgentSpec, design: AgentDesign | None = None, *,
+def agent_rows(exp: Experiment, spec: AgentSpec, design: AgentDesign | None = None, *,
                governor: bool = True) -> list[Row]:
-    d = design or design_agent(scn, nominal(spec))
+    d = design or design_agent(exp, nominal(spec))
     aid = spec.id
     rows: list[Row] = []
     half = float(np.min((spec.U.hi - spec.U.lo) / 2))
@@ -73,7 +73,7 @@ def agent_rows(scn: Scenario, spec: AgentSpec, design: AgentDesign | None = None
     true_norm = float(np.linalg.norm(spec.W))
     rows.append(Row(aid, "w_bound >= ||W||_F (plant truth)", wb >= true_norm - 1e-12,
                     f"w_bound = {wb:.4g}, ||W||_F = {true_norm:.4g}"))
-    lam = np.linalg.eigvalsh(scn.Gamma)
+    lam = np.linalg.eigvalsh(exp.Gamma)
     rows.append(Row(aid, "lambda_max(Gamma) < 2", bool(lam[-1] < 2), f"lambda = {np.round(lam, 6).tolist()}"))
     rows.append(Row(aid, "Lemma 2: u_max > u^a_max", half > d.ua_max, f"u^a_max = {d.ua_max:.4g}, u_max = {half:.4g}"))
     up = d.U_prime
@@ -84,12 +84,12 @@ def agent_rows(scn: Scenario, spec: AgentSpec, design: AgentDesign | None = None
                     f"U' = [{_fmt(up.lo)}, {_fmt(up.hi)}], U_r = [{_fmt(ur.lo)}, {_fmt(ur.hi)}], "
                     f"X_r = [{_fmt(d.X_r.lo)}, {_fmt(d.X_r.hi)}] ({d.tightening.get('mode')})"))
     if governor:
-        rows.append(governor_row(scn, spec, d))
+        rows.append(governor_row(exp, spec, d))
     return rows
 
 
-def governor_row(scn: Scenario, spec: AgentSpec, d: AgentDesign) -> Row:
-    g = scn.cfg.governor
+def governor_row(exp: Experiment, spec: AgentSpec, d: AgentDesign) -> Row:
+    g = spec.governor
     try:
         ref = solve_governor(spec.model, spec.x0, spec.x_e, spec.u_e, g.horizon, d.Q_gov, d.R_gov, d.X_r, d.U_r,
                              max_horizon=g.max_horizon)
@@ -102,10 +102,10 @@ def _fmt(v: np.ndarray) -> str:
     return ", ".join(f"{x:.4g}" for x in np.atleast_1d(v))
 
 
-def report(scn: Scenario, designs: dict[str, AgentDesign] | None = None) -> list[Row]:
+def report(exp: Experiment, designs: dict[str, AgentDesign] | None = None) -> list[Row]:
     rows = []
-    for a in scn.agents:
-        rows.extend(agent_rows(scn, a, (designs or {}).get(a.id)))
+    for a in exp.agents:
+        rows.extend(agent_rows(exp, a, (designs or {}).get(a.id)))
     return rows
 
 

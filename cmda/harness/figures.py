@@ -10,7 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from cmda.scenario.schema import Scenario  # noqa: E402
+from cmda.scenario.experiment import Experiment  # noqa: E402
 
 
 def _save(fig, path: Path) -> None:
@@ -21,9 +21,9 @@ def _save(fig, path: Path) -> None:
     tmp.replace(path)
 
 
-def write_figures(out: Path, scn: Scenario, traj: dict[str, np.ndarray], *, baseline: dict[str, np.ndarray] | None = None) -> list[Path]:
+def write_figures(out: Path, exp: Experiment, traj: dict[str, np.ndarray], *, baseline: dict[str, np.ndarray] | None = None) -> list[Path]:
     paths = []
-    for a in scn.agents:
+    for a in exp.agents:
         if f"{a.id}/x" not in traj:
             continue
         t = traj[f"{a.id}/t"]
@@ -42,7 +42,7 @@ def write_figures(out: Path, scn: Scenario, traj: dict[str, np.ndarray], *, base
             ax.set_ylabel(f"$x_{i + 1}$")
             ax.grid(alpha=0.3)
         axes[0, 0].legend(loc="best", fontsize=8)
-        axes[0, 0].set_title(f"{scn.name} / {a.id}: states")
+        axes[0, 0].set_title(f"{exp.name} / {a.id}: states")
         axes[-1, 0].set_xlabel("time [s]")
         p = out / f"{a.id}_states.png"
         _save(fig, p)
@@ -61,7 +61,7 @@ def write_figures(out: Path, scn: Scenario, traj: dict[str, np.ndarray], *, base
             ax.axhline(a.U.hi[i], color="tab:red", lw=0.6, alpha=0.5)
             ax.grid(alpha=0.3)
         axes[0, 0].legend(loc="best", fontsize=8)
-        axes[0, 0].set_title(f"{scn.name} / {a.id}: control components")
+        axes[0, 0].set_title(f"{exp.name} / {a.id}: control components")
         axes[-1, 0].set_xlabel("time [s]")
         p = out / f"{a.id}_controls.png"
         _save(fig, p)
@@ -77,7 +77,7 @@ def write_figures(out: Path, scn: Scenario, traj: dict[str, np.ndarray], *, base
             c = colors[j % len(colors)]
             ax.plot(t, Kf[:, j], color=c, lw=1.2, label=f"$K_{{{j + 1}}}$")
             ax.axhline(negW[j], color=c, ls=":", lw=1.0)
-        ax.set_title(f"{scn.name} / {a.id}: learned weights $K_t$ (dotted: $-W$, plant ground truth)")
+        ax.set_title(f"{exp.name} / {a.id}: learned weights $K_t$ (dotted: $-W$, plant ground truth)")
         ax.set_xlabel("time [s]")
         ax.grid(alpha=0.3)
         ax.legend(loc="best", fontsize=7, ncol=min(mq, 5))

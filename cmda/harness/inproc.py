@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Callable
 
 from agent.node import AgentNode
-from cmda.scenario.schema import Scenario
+from cmda.scenario.experiment import Experiment
 from cmda.transport.inproc import InprocBus, InprocTransport
 from coordinator.node import CoordinatorNode
 
@@ -23,7 +23,7 @@ class InprocRun:
     bus: InprocBus
 
 
-def run_inproc(scn: Scenario, run_id: str, *, adapt: bool = True, steps: int | None = None,
+def run_inproc(exp: Experiment, run_id: str, *, adapt: bool = True, steps: int | None = None,
                observer: Callable[[str, bytes], None] | None = None,
                progress: Callable[[int], None] | None = None, replay_links: Path | None = None) -> InprocRun:
     bus = InprocBus()
@@ -31,10 +31,10 @@ def run_inproc(scn: Scenario, run_id: str, *, adapt: bool = True, steps: int | N
         InprocTransport(bus, "observer").subscribe(f"cmda/{run_id}/tel/**", observer)
     from cmda.transport.emulated import agent_uplink, coordinator_downlinks
 
-    coord = CoordinatorNode(scn, InprocTransport(bus, "coordinator"), run_id, adapt=adapt,
-                            downlinks=coordinator_downlinks(scn, replay_links))
-    agents = [AgentNode(scn, a.id, InprocTransport(bus, a.id), run_id, adapt=adapt, steps=steps,
-                        uplink=agent_uplink(scn, a.id, replay_links)) for a in scn.agents]
+    coord = CoordinatorNode(exp, InprocTransport(bus, "coordinator"), run_id, adapt=adapt,
+                            downlinks=coordinator_downlinks(exp, replay_links))
+    agents = [AgentNode(exp, a.id, InprocTransport(bus, a.id), run_id, adapt=adapt, steps=steps,
+                        uplink=agent_uplink(exp, a.id, replay_links)) for a in exp.agents]
     for a in agents:
         a.start()
     last = -1

@@ -9,15 +9,15 @@ from typing import Any
 import numpy as np
 
 from cmda.records import atomic_write_bytes, load_record, percentiles
-from cmda.scenario.schema import Scenario, as_matrix
+from cmda.scenario.experiment import Experiment
 
 LYAPUNOV_TOL = 1e-9
 
 
-def load_nodes(nodes_dir: Path, scn: Scenario) -> tuple[dict[str, np.ndarray], dict[str, Any], dict[str, tuple]]:
+def load_nodes(nodes_dir: Path, exp: Experiment) -> tuple[dict[str, np.ndarray], dict[str, Any], dict[str, tuple]]:
     c_arr, c_meta = load_record(nodes_dir / "coordinator")
     agents = {}
-    for a in scn.agents:
+    for a in exp.agents:
         p = nodes_dir / f"agent-{a.id}"
         if p.with_suffix(".npz").exists():
             agents[a.id] = load_record(p)
@@ -32,9 +32,9 @@ def reference_series(gov_x: np.ndarray, gov_u: np.ndarray, x_e: np.ndarray, u_e:
     return xr, ur
 
 
-def merge(scn: Scenario, c_arr: dict[str, np.ndarray], agents: dict[str, tuple]) -> dict[str, np.ndarray]:
+def merge(exp: Experiment, c_arr: dict[str, np.ndarray], agents: dict[str, tuple]) -> dict[str, np.ndarray]:
     out: dict[str, np.ndarray] = {}
-    for a in scn.agents:
+    for a in exp.agents:
         if a.id not in agents:
             continue
         arr, _ = agents[a.id]
@@ -50,14 +50,13 @@ def merge(scn: Scenario, c_arr: dict[str, np.ndarray], agents: dict[str, tuple])
     return out
 
 
-def agent_metrics(scn: Scenario, aid: str, traj: dict[str, np.ndarray], counters: dict[str, Any]) -> dict[str, Any]:
-    a = scn.agent(aid)
+def agent_metrics(exp: Experiment, aid: str, traj: dict[str, np.ndarray], counters: dict[str, Any]) -> dict[str, Any]:
+    a = exp.agent(aid)
     d, m = a.model.d, a.model.m
-    Q = as_matrix(scn.cfg.mpc.Q, d, d, "mpc.Q", scn.source)
-    R = as_matrix(scn.cfg.mpc.R, m, m, "mpc.R", scn.source)
+    Q, R = a.mpc.Q, a.mpc.R
     x, xr, u, ur = (traj[f"{aid}/{k}"] for k in ("x", "x_ref", "u", "u_ref"))
     T = u.shape[0]
-    dt = scn.dt
+    dt = exp.dt
     err_e = np.linalg.norm(x - a.x_e, axis=1)
     tail = err_e[T - max(1, T // 4) + 1:] if T >= 4 else err_e
     ex = x[:T] - xr[:T]
@@ -84,13 +83,13 @@ def agent_metrics(scn: Scenario, aid: str, traj: dict[str, np.ndarray], counters
     }
 
 
-def build_metrics(scn: Scenario, mode: str, transport: str, clock: str, traj: dict[str, np.ndarray],
+def build_metrics(exp: Experiment, mode: str, transport: str, clock: str, traj: dict[str, np.ndarray],
                   c_meta: dict[str, Any], agents: dict[str, tuple], extra: dict[str, Any] | None = None) -> dict[str, Any]:
     steps = max((agents[a][0]["u"].shape[0] for a in agents), default=0)
     met: dict[str, Any] = {
-        "scenario": scn.name, "mode": mode, "transport": transport, "clock": clock, "steps": steps, "dt": scn.dt,
-        "seed": scn.cfg.seed,
-        "agents": {aid: agent_metrics(scn, aid, traj, agents[aid][1]) for aid in agents},
+        "scenario": exp.name, "mode": mode, "transport": transport, "clock": clock, "steps": steps, "dt": exp.dt,
+        "seed": exp.seed,
+        "agents": {aid: agent_metrics(exp, aid, traj, agents[aid][1]) for aid in agents},
         "solve_ms": c_meta.get("solve_ms"), "step_ms": c_meta.get("step_ms"),
         "coordinator": {"decode_errors": c_meta.get("decode_errors", 0),
                         "agents": c_meta.get("agents", {}), "events": c_meta.get("events", [])},
@@ -113,7 +112,7 @@ def build_metrics(scn: Scenario, mode: str, transport: str, clock: str, traj: di
     return met
 
 
-def write_outputs(out: Path, scn: Scenario, traj: dict[str, np.ndarray], metrics: dict[str, Any],
+def write_outputs(out: Path, exp: Experiment, traj: dict[str, np.ndarray], metrics: dict[str, Any],
                   *, figures: bool = True, compare_with: dict[str, np.ndarray] | None = None) -> None:
     import io
 
@@ -125,4 +124,4 @@ def write_outputs(out: Path, scn: Scenario, traj: dict[str, np.ndarray], metrics
     if figures:
         from cmda.harness.figures import write_figures
 
-        write_figures(out / "figures", scn, traj, baseline=compare_with)
+        write_figures(out / "figures", exp, traj, baseline=compare_with)

@@ -170,22 +170,22 @@ def run_metrics(data: dict[str, Any], *, adapt: bool = True, steps: int | None =
 
     from cmda.harness import report
     from cmda.harness.inproc import RunFailed, run_inproc
-    from cmda.scenario.schema import as_matrix, parse_scenario
+    from cmda.scenario.load import parse_experiment
 
     t0 = time.perf_counter()
-    scn = parse_scenario(data, f"<sweep {run_id}>")
-    run = run_inproc(scn, run_id, adapt=adapt, steps=steps)
+    exp = parse_experiment(data, f"<sweep {run_id}>")
+    run = run_inproc(exp, run_id, adapt=adapt, steps=steps)
     c_arr, c_meta = run.coordinator.arrays(), run.coordinator.counters()
     if c_meta.get("failed"):
         raise RunFailed(c_meta["failed"])
     agents = {a.sender: (a.arrays(), a.counters()) for a in run.agents}
-    traj = report.merge(scn, c_arr, agents)
+    traj = report.merge(exp, c_arr, agents)
     mode = "adaptive" if adapt else "baseline"
-    met = report.build_metrics(scn, mode, "inproc", "lockstep", traj, c_meta, agents)
+    met = report.build_metrics(exp, mode, "inproc", "lockstep", traj, c_meta, agents)
     per = met["agents"]
     ratios, state_cost = {}, {}
-    for a in scn.agents:
-        Q = as_matrix(scn.cfg.mpc.Q, a.model.d, a.model.d, "mpc.Q", scn.source)
+    for a in exp.agents:
+        Q = a.mpc.Q
         x, xr = traj[f"{a.id}/x"], traj[f"{a.id}/x_ref"]
         ex = x[: traj[f"{a.id}/u"].shape[0]] - xr[: traj[f"{a.id}/u"].shape[0]]
         state_cost[a.id] = float(np.einsum("ti,ij,tj->", ex, Q, ex))
@@ -511,23 +511,25 @@ def _fresh_out(path: Path) -> None:
 def _load_data(path: str) -> tuple[dict[str, Any], Any]:
     import yaml
 
-    from cmda.scenario.schema import ScenarioError, load_scenario
+    from cmda.scenario.errors import ScenarioError
+    from cmda.scenario.load import load_experiment
 
     try:
-        scn = load_scenario(path)  # the one-line errors for a missing file or bad YAML / schema
+        exp = load_experiment(path)  # the one-line errors for a missing file or bad YAML / schema
     except ScenarioError as exc:
         raise CliError(str(exc)) from None
     data = yaml.safe_load(Path(path).read_text())
-    return data, scn
+    return data, exp
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     from cmda.records import atomic_write_bytes
-    from cmda.scenario.schema import ScenarioError, parse_scenario
+    from cmda.scenario.errors import ScenarioError
+    from cmda.scenario.load import parse_experiment
 
     flags = parse_flags(args)
-    data, scn = _load_data(args.scenario)
-    out = Path(args.out) if args.out else Path("runs") / f"sweep-{scn.name}-{_dt.datetime.now():%Y%m%d-%H%M%S}"
+    data, exp = _load_data(args.scenario)
+    out = Path(args.out) if args.out else Path("runs") / f"sweep-{exp.name}-{_dt.datetime.now():%Y%m%d-%H%M%S}"
     _fresh_out(out)
     grid = build_grid(data, losses=flags["losses"], bursts=flags["bursts"], burst_loss=flags["burst_loss"],
                       outages=flags["outages"], policies=flags["policies"], seeds=flags["seeds"],
@@ -535,11 +537,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     tasks = list(grid.tasks.values())
     for t in tasks:  # every variant is valid before anything runs
         try:
-            parse_scenario(t.data, scn.source)
+            parse_experiment(t.data, exp.source)
         except ScenarioError as exc:
             raise CliError(f"sweep variant ({_describe(t.data, t.adapt)}): {exc}") from None
     if not args.quiet:
-        print(f"cmda sweep: {scn.name}: {len(grid.points)} runs in the grid, {len(tasks)} distinct, "
+        print(f"cmda sweep: {exp.name}: {len(grid.points)} runs in the grid, {len(tasks)} distinct, "
               f"{min(flags['jobs'], len(tasks))} worker(s)", file=sys.stderr)
     work = out.with_name(out.name + ".partial")
     if work.exists():
@@ -548,12 +550,12 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     try:
         results = run_tasks(tasks, flags["jobs"], quiet=args.quiet)
-        agent_ids = [a.id for a in scn.agents]
+        agent_ids = [a.id for a in exp.agents]
         rows = make_rows(grid, results, agent_ids)
         atomic_write_bytes(work / "sweep.csv", csv_bytes(rows, agent_ids))
-        summary = build_summary(scn, args, flags, rows, n_tasks=len(tasks), wall_s=time.perf_counter() - t0)
+        summary = build_summary(exp, args, flags, rows, n_tasks=len(tasks), wall_s=time.perf_counter() - t0)
         atomic_write_bytes(work / "summary.json", json.dumps(summary, indent=2).encode())
-        write_plots(work, scn.name, summary)
+        write_plots(work, exp.name, summary)
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)
         print("cmda: sweep: no result written", file=sys.stderr)
@@ -566,11 +568,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_summary(scn, args: argparse.Namespace, flags: dict[str, Any], rows: list[dict[str, Any]], *,
+def build_summary(exp, args: argparse.Namespace, flags: dict[str, Any], rows: list[dict[str, Any]], *,
                   n_tasks: int, wall_s: float) -> dict[str, Any]:
     summary: dict[str, Any] = {
-        "scenario": scn.name, "source": str(args.scenario), "base_seed": scn.cfg.seed,
-        "steps": flags["steps"] if flags["steps"] is not None else scn.cfg.steps, "dt": scn.dt,
+        "scenario": exp.name, "source": str(args.scenario), "base_seed": exp.seed,
+        "steps": flags["steps"] if flags["steps"] is not None else exp.steps, "dt": exp.dt,
         "grid": {"loss": flags["losses"], "burst": flags["bursts"], "burst_loss": flags["burst_loss"],
                  "outage": flags["outages"], "outage_start_step": OUTAGE_START_STEP,
                  "policy": flags["policies"], "modes": flags["modes"], "seeds": flags["seeds"]},

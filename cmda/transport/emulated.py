@@ -50,23 +50,24 @@ def _replay(replay_dir, name: str):
     return ReplayLink.from_file(path, name=name)
 
 
-def agent_uplink(scn, agent_id: str, replay_dir=None):
+def agent_uplink(exp, agent_id: str, replay_dir=None):
     """The agent's uplink ``<agent>/up`` from the scenario's ``links:`` (None without one), or
     the recorded trace of an earlier run when ``replay_dir`` is given."""
-    if scn.links is None:
+    spec = exp.agent(agent_id)
+    if spec.links is None:
         return None
     if replay_dir is not None:
         return _replay(replay_dir, f"{agent_id}/up")
-    return Link(scn.links.resolve(agent_id)[0], scn.cfg.seed, f"{agent_id}/up")
+    return Link(spec.links[0], exp.seed, f"{agent_id}/up")
 
 
-def coordinator_downlinks(scn, replay_dir=None) -> dict:
+def coordinator_downlinks(exp, replay_dir=None) -> dict:
     """The coordinator's downlinks ``<agent>/down`` for every agent (empty without ``links:``)."""
-    if scn.links is None:
+    if not exp.has_links:
         return {}
     if replay_dir is not None:
-        return {a.id: _replay(replay_dir, f"{a.id}/down") for a in scn.agents}
-    return {a.id: Link(scn.links.resolve(a.id)[1], scn.cfg.seed, f"{a.id}/down") for a in scn.agents}
+        return {a.id: _replay(replay_dir, f"{a.id}/down") for a in exp.agents}
+    return {a.id: Link(a.links[1], exp.seed, f"{a.id}/down") for a in exp.agents if a.links is not None}
 
 
 def save_traces(directory, senders) -> None:

@@ -227,11 +227,11 @@ def load_npz(path: Path) -> dict[str, np.ndarray]:
 def traj_from_records(record_dir: Path) -> dict[str, np.ndarray]:
     """Merge hand-started node records the way ``cmda run`` does."""
     from cmda.harness import report
-    from cmda.scenario.schema import load_scenario
+    from cmda.scenario.load import load_experiment
 
-    scn = load_scenario(SCENARIO)
-    c_arr, _, agents = report.load_nodes(record_dir, scn)
-    return report.merge(scn, c_arr, agents)
+    exp = load_experiment(SCENARIO)
+    c_arr, _, agents = report.load_nodes(record_dir, exp)
+    return report.merge(exp, c_arr, agents)
 
 
 def max_abs_diff(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> float:

@@ -25,7 +25,7 @@ import pytest
 
 from cmda.dashboard import Dashboard
 from cmda.harness.inproc import run_inproc
-from cmda.scenario.schema import load_scenario
+from cmda.scenario.load import load_experiment
 from cmda.transport.base import free_port
 
 pytestmark = pytest.mark.integration
@@ -99,8 +99,8 @@ def test_web_viewer_renders_the_dashboard_in_headless_chromium(tmp_path: Path) -
         assert dash.viewer_url and dash.viewer_url.startswith("http://127.0.0.1:")
         assert dash.grpc_url and dash.grpc_url.startswith("rerun+http://127.0.0.1:")
         # the real wing-rock scenario (with its lossy links, so every panel has data), in-process
-        scn = load_scenario(ROOT / "scenarios" / "wingrock_lossy.yaml")
-        run_inproc(scn, "browser-run", steps=STEPS, observer=dash.handle)
+        exp = load_experiment(ROOT / "scenarios" / "wingrock_lossy.yaml")
+        run_inproc(exp, "browser-run", steps=STEPS, observer=dash.handle)
         dash.flush()
 
         dbg = free_port()

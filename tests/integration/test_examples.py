@@ -18,22 +18,22 @@ import pytest
 
 from cmda.harness import report
 from cmda.harness.inproc import run_inproc, save_nodes
-from cmda.scenario.schema import load_scenario
+from cmda.scenario.load import load_experiment
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _run(scn, tmp: Path, adapt: bool, steps: int | None = None):
-    run = run_inproc(scn, f"t-{int(adapt)}", adapt=adapt, steps=steps)
+def _run(exp, tmp: Path, adapt: bool, steps: int | None = None):
+    run = run_inproc(exp, f"t-{int(adapt)}", adapt=adapt, steps=steps)
     nodes = tmp / ("adaptive" if adapt else "baseline")
     save_nodes(run, nodes)
-    c_arr, c_meta, agents = report.load_nodes(nodes, scn)
-    traj = report.merge(scn, c_arr, agents)
-    return traj, report.build_metrics(scn, "adaptive" if adapt else "baseline", "inproc", "lockstep", traj, c_meta, agents)
+    c_arr, c_meta, agents = report.load_nodes(nodes, exp)
+    traj = report.merge(exp, c_arr, agents)
+    return traj, report.build_metrics(exp, "adaptive" if adapt else "baseline", "inproc", "lockstep", traj, c_meta, agents)
 
 
-def _check_constraints(scn, traj):
-    for a in scn.agents:
+def _check_constraints(exp, traj):
+    for a in exp.agents:
         u = traj[f"{a.id}/u"]
         x = traj[f"{a.id}/x"]
         assert np.all(u >= a.U.lo - 1e-9) and np.all(u <= a.U.hi + 1e-9), f"{a.id}: u left U"
@@ -66,27 +66,27 @@ def test_wingrock_compare_cli(tmp_path):
     z = np.load(out / "adaptive/trajectories.npz")
     for k in ("t", "x", "x_ref", "u_ref", "u_mpc", "u_adapt", "u", "K"):
         assert f"a1/{k}" in z.files
-    scn = load_scenario(ROOT / "scenarios/wingrock.yaml")
-    _check_constraints(scn, {k: z[k] for k in z.files})
+    exp = load_experiment(ROOT / "scenarios/wingrock.yaml")
+    _check_constraints(exp, {k: z[k] for k in z.files})
 
 
 @pytest.mark.timeout(600)
 def test_cstr_variant_adaptation_beats_baseline(tmp_path):
-    scn = load_scenario(ROOT / "scenarios/cstr_assumptions.yaml")
-    ad_traj, ad = _run(scn, tmp_path, True, steps=300)
-    bl_traj, bl = _run(scn, tmp_path, False, steps=300)
+    exp = load_experiment(ROOT / "scenarios/cstr_assumptions.yaml")
+    ad_traj, ad = _run(exp, tmp_path, True, steps=300)
+    bl_traj, bl = _run(exp, tmp_path, False, steps=300)
     a, b = ad["agents"]["reactor"], bl["agents"]["reactor"]
     assert a["tail_rms"] < b["tail_rms"]
     assert a["weight_error"] < 0.1 * b["weight_error"]  # sin t is persistently exciting: K -> -W
-    _check_constraints(scn, ad_traj)
-    _check_constraints(scn, bl_traj)
+    _check_constraints(exp, ad_traj)
+    _check_constraints(exp, bl_traj)
 
 
 @pytest.mark.timeout(600)
 @pytest.mark.xfail(strict=True, reason="paper's CSTR (W = 2) violates Lemma 2: with u + u^a in U the adaptive "
                                        "loop cannot cool little enough to ignite (docs/reproduction.md)")
 def test_cstr_paper_adaptation_beats_baseline(tmp_path):
-    scn = load_scenario(ROOT / "scenarios/cstr.yaml")
-    _, ad = _run(scn, tmp_path, True, steps=300)
-    _, bl = _run(scn, tmp_path, False, steps=300)
+    exp = load_experiment(ROOT / "scenarios/cstr.yaml")
+    _, ad = _run(exp, tmp_path, True, steps=300)
+    _, bl = _run(exp, tmp_path, False, steps=300)
     assert ad["agents"]["reactor"]["tail_rms"] < bl["agents"]["reactor"]["tail_rms"]

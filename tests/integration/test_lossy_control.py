@@ -23,7 +23,7 @@ import yaml
 
 from cmda.harness import report, sweep
 from cmda.harness.inproc import run_inproc
-from cmda.scenario.schema import parse_scenario
+from cmda.scenario.load import parse_experiment
 
 ROOT = Path(__file__).resolve().parents[2]
 LOSSY = ROOT / "scenarios" / "wingrock_lossy.yaml"
@@ -39,20 +39,20 @@ def data() -> dict:
 
 def _run(d: dict, adapt: bool = True):
     """(scenario, nodes, trajectories, metrics) of one in-process run."""
-    scn = parse_scenario(d, "test")
-    run = run_inproc(scn, "lossy-test", adapt=adapt)
+    exp = parse_experiment(d, "test")
+    run = run_inproc(exp, "lossy-test", adapt=adapt)
     agents = {a.sender: (a.arrays(), a.counters()) for a in run.agents}
     c_meta = run.coordinator.counters()
     assert not c_meta["failed"]
-    traj = report.merge(scn, run.coordinator.arrays(), agents)
-    met = report.build_metrics(scn, "adaptive" if adapt else "baseline", "inproc", "lockstep", traj, c_meta, agents)
-    return scn, run, traj, met
+    traj = report.merge(exp, run.coordinator.arrays(), agents)
+    met = report.build_metrics(exp, "adaptive" if adapt else "baseline", "inproc", "lockstep", traj, c_meta, agents)
+    return exp, run, traj, met
 
 
-def _assert_safe_and_converged(scn, traj, met):
-    for a in scn.agents:
+def _assert_safe_and_converged(exp, traj, met):
+    for a in exp.agents:
         x, u = traj[f"{a.id}/x"], traj[f"{a.id}/u"]
-        assert x.shape[0] == scn.cfg.steps + 1
+        assert x.shape[0] == exp.steps + 1
         # within X and U at every step (u is saturated to U by the agent, x is not: X is the real test)
         assert all(a.X.contains(v) for v in x), f"{a.id} left X"
         assert all(a.U.contains(v) for v in u), f"{a.id} left U"
@@ -66,14 +66,14 @@ def _assert_safe_and_converged(scn, traj, met):
 def test_thirty_percent_bernoulli_loss_on_both_links_is_safe_and_converges(data):
     d = sweep.variant_data(data, loss=0.3, burst=1, policy="buffer")
     assert d["links"]["default"]["up"]["loss"] == {"model": "bernoulli", "p": 0.3}
-    scn, run, traj, met = _run(d)
-    _assert_safe_and_converged(scn, traj, met)
+    exp, run, traj, met = _run(d)
+    _assert_safe_and_converged(exp, traj, met)
     for aid, lk in met["links"].items():
         for direction in ("up", "down"):
             assert 0.2 < lk[direction]["realised_loss_rate"] < 0.4, (aid, direction, lk[direction])
         m = met["agents"][aid]
-        assert m["commands_missed"] >= 0.25 * scn.cfg.steps  # the channel really was lossy
-        assert m["observations_missed"] >= 0.2 * scn.cfg.steps
+        assert m["commands_missed"] >= 0.25 * exp.steps  # the channel really was lossy
+        assert m["observations_missed"] >= 0.2 * exp.steps
         assert m["fallback_steps"] <= 5  # the plan buffer bridged (almost) every gap
 
 
@@ -105,8 +105,8 @@ def test_outage_shorter_than_the_plan_horizon_is_survived_with_the_buffer(data):
     L = 15  # steps 20..34 blacked out on both links; the MPC horizon (the plan length) is 20
     assert L < data["mpc"]["horizon"]
     d = sweep.variant_data(data, outage=L, policy="buffer")
-    scn, run, traj, met = _run(d)
-    _assert_safe_and_converged(scn, traj, met)
+    exp, run, traj, met = _run(d)
+    _assert_safe_and_converged(exp, traj, met)
     for a in run.agents:
         src = traj[f"{a.sender}/source"]
         assert np.all(src[20:20 + L] == 1), src[18:22 + L]  # PLAN: the buffered plan through the blackout

@@ -82,7 +82,7 @@ def test_observation_policies_predict_and_hold():
     import yaml
 
     from cmda.harness.inproc import run_inproc
-    from cmda.scenario.schema import parse_scenario
+    from cmda.scenario.load import parse_experiment
 
     data = yaml.safe_load(open(SCN))
     data["links"] = {"default": {"up": {"clock": "step", "loss": {"model": "bernoulli", "p": 0.4}},
@@ -90,7 +90,7 @@ def test_observation_policies_predict_and_hold():
     out = {}
     for policy in ("predict", "hold"):
         data["runtime"]["observation_policy"] = policy
-        run = run_inproc(parse_scenario(data, "policy.yaml"), f"pol-{policy}", steps=120)
+        run = run_inproc(parse_experiment(data, "policy.yaml"), f"pol-{policy}", steps=120)
         served = run.coordinator.served["a1"]
         assert served.observations_missed > 20
         assert sum(served.predicted) == served.observations_missed  # every lost observation was bridged

@@ -171,7 +171,7 @@ def _compare(name: str, got: dict[str, np.ndarray], want: dict[str, np.ndarray],
 @pytest.mark.timeout(180)
 def test_coordinator_and_agents_in_separate_network_namespaces(netns_pair: NetnsPair, tmp_path: Path) -> None:
     from cmda.harness.inproc import run_inproc
-    from cmda.scenario.schema import load_scenario
+    from cmda.scenario.load import load_experiment
 
     ns = netns_pair
     run_id = f"netns-{uuid.uuid4().hex[:10]}"
@@ -213,8 +213,8 @@ def test_coordinator_and_agents_in_separate_network_namespaces(netns_pair: Netns
             assert (records / f"{name}{ext}").is_file(), f"missing record {name}{ext}\n{report}"
 
     # the same run in one process, on the deterministic in-memory bus
-    scn = load_scenario(str(SCENARIO))
-    ref = run_inproc(scn, run_id, steps=STEPS)
+    exp = load_experiment(str(SCENARIO))
+    ref = run_inproc(exp, run_id, steps=STEPS)
     problems = []
     for agent in ref.agents:
         want = agent.arrays()

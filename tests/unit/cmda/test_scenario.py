@@ -14,8 +14,10 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from cmda.scenario import schema as S
-from cmda.scenario.schema import ScenarioError, load_scenario, parse_scenario
+from cmda.models import Box
+from cmda.scenario import resolve as S
+from cmda.scenario.errors import ScenarioError
+from cmda.scenario.load import load_experiment, parse_experiment
 
 HERE = Path(__file__).parent
 DATA = HERE.parents[1] / "data" / "scenarios"
@@ -44,26 +46,26 @@ def test_corpus_size():
 
 @pytest.mark.parametrize("path", VALID, ids=lambda p: p.name)
 def test_valid_scenarios_load(path):
-    scn = load_scenario(path)
-    assert scn.source == path.name
-    assert len(scn.agents) == len(scn.cfg.agents) >= 1
-    for i, a in enumerate(scn.agents):
+    exp = load_experiment(path)
+    assert exp.source == path.name
+    assert len(exp.agents) == len(yaml.safe_load(path.read_text())["agents"]) >= 1
+    for i, a in enumerate(exp.agents):
         assert a.index == i
         assert a.W.shape == (a.model.m, a.features.q)
         assert a.X.contains(a.x0)
-        assert scn.Gamma.shape == (a.model.m, a.model.m)
-        assert np.allclose(scn.Gamma, scn.Gamma.T) and np.max(np.linalg.eigvalsh(scn.Gamma)) < 2
+        assert exp.Gamma.shape == (a.model.m, a.model.m)
+        assert np.allclose(exp.Gamma, exp.Gamma.T) and np.max(np.linalg.eigvalsh(exp.Gamma)) < 2
         assert a.x0.dtype == np.float64 and a.W.dtype == np.float64
-        assert scn.agent(a.id) is a
+        assert exp.agent(a.id) is a
 
 
 def test_valid_wingrock_resolution():
-    scn = load_scenario(DATA / "valid-wingrock.yaml")
-    assert scn.name == "wr-test" and scn.dt == 0.05
-    a1, a2 = scn.agents
+    exp = load_experiment(DATA / "valid-wingrock.yaml")
+    assert exp.name == "wr-test" and exp.dt == 0.05
+    a1, a2 = exp.agents
     assert (a1.id, a2.id) == ("a1", "a2")
     np.testing.assert_array_equal(a2.W, [[0.8484, 3.3024, -0.3744, 0.0570, 0.1290]])
-    np.testing.assert_array_equal(scn.Gamma, [[1.5]])
+    np.testing.assert_array_equal(exp.Gamma, [[1.5]])
     assert a1.model.linear and a1.features.kind == "wingrock"
     assert a1.w_bound == 2.87
     # the threshold is auto: 0.1 * 30 deg in radians, output scaled back by 180/pi
@@ -72,33 +74,33 @@ def test_valid_wingrock_resolution():
 
 
 def test_valid_cstr_defaults_and_scalar_shortcuts():
-    scn = load_scenario(DATA / "valid-cstr.yaml")
-    assert scn.name == "valid-cstr"  # no name: the file stem
-    a = scn.agents[0]
+    exp = load_experiment(DATA / "valid-cstr.yaml")
+    assert exp.name == "valid-cstr"  # no name: the file stem
+    a = exp.agents[0]
     np.testing.assert_array_equal(a.W, [[2.0]])
     assert a.model.kind == "cstr" and not a.model.linear and a.features.kind == "sin_t"
-    assert scn.cfg.runtime.fallback == "zero" and scn.cfg.runtime.plan_buffer is False
-    assert scn.cfg.runtime.observation_policy == "predict"  # default kept
+    assert exp.runtime.fallback == "zero" and exp.runtime.plan_buffer is False
+    assert exp.runtime.observation_policy == "predict"  # default kept
     assert a.tightening.mode == "given"
-    np.testing.assert_array_equal(scn.matrix(scn.cfg.mpc.Qf, 2, "mpc.Qf"), 1e5 * np.eye(2))
+    np.testing.assert_array_equal(a.mpc.Qf, 1e5 * np.eye(2))
 
 
 def test_valid_two_input_overrides_and_matrices():
-    scn = load_scenario(DATA / "valid-two-input.yaml")
-    left, right = scn.agents
-    np.testing.assert_array_equal(scn.Gamma, [[1.0, 0.3], [0.3, 0.8]])
+    exp = load_experiment(DATA / "valid-two-input.yaml")
+    left, right = exp.agents
+    np.testing.assert_array_equal(exp.Gamma, [[1.0, 0.3], [0.3, 0.8]])
     np.testing.assert_array_equal(left.X.lo, [-10.0, -10.0])
     np.testing.assert_array_equal(right.X.lo, [-20.0, -10.0])   # per-agent constraints
     np.testing.assert_array_equal(right.U.hi, [4.0, 4.0])
     np.testing.assert_array_equal(right.x_e, [1.0, 0.0])         # per-agent equilibrium
     np.testing.assert_array_equal(left.x_e, [0.0, 0.0])
-    np.testing.assert_array_equal(scn.matrix(scn.cfg.governor.Q, 2, "governor.Q"), np.diag([1.0, 2.0]))
+    np.testing.assert_array_equal(left.governor.Q, np.diag([1.0, 2.0]))
     assert right.W.shape == (2, 5)
 
 
 def test_valid_plugin_scenario_builds_plugin_model_and_features():
-    scn = load_scenario(DATA / "valid-plugin.yaml")
-    a = scn.agents[0]
+    exp = load_experiment(DATA / "valid-plugin.yaml")
+    a = exp.agents[0]
     assert a.model.kind == "plugin_example:pendulum_ode" and not a.model.linear
     assert a.features.q == 3 and a.features.time_dependent
     np.testing.assert_allclose(a.features(np.array([0.5, 2.0]), 0.25), [np.sin(0.5), np.cos(0.5), 4.0])
@@ -110,7 +112,7 @@ def test_repository_scenarios_load():
     root = HERE.parents[2] / "scenarios"
     for name in ("wingrock.yaml", "cstr.yaml"):
         if (root / name).exists():
-            assert load_scenario(root / name).agents
+            assert load_experiment(root / name).agents
 
 
 # --------------------------------------------------------------------------- invalid files
@@ -120,7 +122,7 @@ def test_repository_scenarios_load():
 def test_invalid_scenarios_are_rejected_with_file_and_reason(path):
     expect = expected_substring(path)
     with pytest.raises(ScenarioError) as info:
-        load_scenario(path)
+        load_experiment(path)
     msg = str(info.value)
     assert msg.startswith(f"{path.name}: "), msg
     assert expect in msg, msg
@@ -130,38 +132,38 @@ def test_invalid_scenarios_are_rejected_with_file_and_reason(path):
 @pytest.mark.parametrize("path", INVALID + VALID, ids=lambda p: p.name)
 def test_load_scenario_raises_nothing_but_scenario_error(path):
     try:
-        load_scenario(path)
+        load_experiment(path)
     except ScenarioError:
         pass
     except Exception as exc:  # pragma: no cover - what this test exists to catch
-        pytest.fail(f"{path.name}: {type(exc).__name__} escaped load_scenario: {exc}")
+        pytest.fail(f"{path.name}: {type(exc).__name__} escaped load_experiment: {exc}")
 
 
 def test_w_shape_message_exactly():
     with pytest.raises(ScenarioError) as info:
-        load_scenario(DATA / "invalid-w-shape.yaml")
+        load_experiment(DATA / "invalid-w-shape.yaml")
     assert str(info.value) == "invalid-w-shape.yaml: agents[1].W: expected 1x5, got 1x4"
     assert (info.value.path, info.value.message) == ("agents[1].W", "expected 1x5, got 1x4")
 
 
 def test_missing_file_directory_and_binary(tmp_path):
     with pytest.raises(ScenarioError, match=r"^nope\.yaml: expected a scenario file"):
-        load_scenario(tmp_path / "nope.yaml")
+        load_experiment(tmp_path / "nope.yaml")
     d = tmp_path / "dir.yaml"
     d.mkdir()
     with pytest.raises(ScenarioError, match=r"^dir\.yaml: "):
-        load_scenario(d)
+        load_experiment(d)
     b = tmp_path / "bin.yaml"
     b.write_bytes(b"\xff\xfe\x00\x81garbage")
     with pytest.raises(ScenarioError, match=r"^bin\.yaml: "):
-        load_scenario(b)
+        load_experiment(b)
 
 
 def test_yaml_tags_are_not_executed(tmp_path):
     p = tmp_path / "tag.yaml"
     p.write_text("dt: !!python/object/apply:os.system ['echo hacked']\n")
     with pytest.raises(ScenarioError, match=r"^tag\.yaml: expected valid YAML"):
-        load_scenario(p)
+        load_experiment(p)
 
 
 # --------------------------------------------------------------------------- bugs in error reporting
@@ -174,7 +176,7 @@ def _err(mutate) -> ScenarioError:
     data = copy.deepcopy(BASE)
     mutate(data)
     with pytest.raises(ScenarioError) as info:
-        parse_scenario(data, "x.yaml")
+        parse_experiment(data, "x.yaml")
     return info.value
 
 
@@ -203,7 +205,7 @@ def test_plugin_module_failing_at_import_is_a_scenario_error(tmp_path):
     p = tmp_path / "broken.yaml"
     p.write_text(text)
     with pytest.raises(ScenarioError, match="plugin_broken"):
-        load_scenario(p)
+        load_experiment(p)
 
 
 # --------------------------------------------------------------------------- fuzzing
@@ -257,7 +259,7 @@ def test_fuzzed_scenarios_raise_only_scenario_error(path, value, delete):
     else:
         node[path[-1]] = value
     try:
-        parse_scenario(data, "fuzz.yaml")
+        parse_experiment(data, "fuzz.yaml")
     except ScenarioError as exc:
         assert str(exc).startswith("fuzz.yaml: ")
 
@@ -282,7 +284,7 @@ def test_as_matrix_shortcuts_and_errors():
 
 
 def test_box_helpers():
-    b = S.Box(np.array([0.0, -1.0]), np.array([1.0, 1.0]))
+    b = Box(np.array([0.0, -1.0]), np.array([1.0, 1.0]))
     assert b.contains(np.array([1.0, -1.0]))
     assert not b.contains(np.array([1.0 + 1e-9, 0.0]))
     assert b.contains(np.array([1.0 + 1e-9, 0.0]), tol=1e-8)
@@ -292,6 +294,6 @@ def test_box_helpers():
 
 
 def test_unknown_agent_lookup():
-    scn = load_scenario(DATA / "valid-wingrock.yaml")
+    exp = load_experiment(DATA / "valid-wingrock.yaml")
     with pytest.raises(KeyError, match="a3"):
-        scn.agent("a3")
+        exp.agent("a3")

@@ -14,7 +14,7 @@ import yaml
 
 from cmda import cli
 from cmda.harness import sweep
-from cmda.scenario.schema import parse_scenario
+from cmda.scenario.load import parse_experiment
 from netem.config import LinkConfig
 from netem.link import Link
 
@@ -46,8 +46,8 @@ def test_policy_runtime_mapping(lossy, policy, runtime):
     for k, v in runtime.items():
         assert d["runtime"][k] == v
     assert d["runtime"]["deadline"] == lossy["runtime"]["deadline"]  # the rest of runtime is kept
-    scn = parse_scenario(d, "t")
-    assert (scn.cfg.runtime.plan_buffer, scn.cfg.runtime.fallback) == (runtime["plan_buffer"], runtime["fallback"])
+    exp = parse_experiment(d, "t")
+    assert (exp.runtime.plan_buffer, exp.runtime.fallback) == (runtime["plan_buffer"], runtime["fallback"])
 
 
 def test_unknown_policy_is_rejected(lossy):
@@ -70,7 +70,7 @@ def test_loss_models(lossy, p, L, model):
         assert link["loss"] == model
         assert link["delay"] == lossy["links"]["default"][direction]["delay"]  # the scenario's delay is kept
         assert "outages" not in link
-    parse_scenario(d, "t")
+    parse_experiment(d, "t")
 
 
 def test_links_are_added_to_a_scenario_without_links(plain):
@@ -79,7 +79,7 @@ def test_links_are_added_to_a_scenario_without_links(plain):
     assert d["links"] == {"default": {dr: {"clock": "step", "loss": {"model": "bernoulli", "p": 0.1}}
                                       for dr in ("up", "down")}}
     assert "links" not in plain  # the input is not modified
-    assert parse_scenario(d, "t").links is not None
+    assert parse_experiment(d, "t").has_links
 
 
 def test_agent_overrides_and_other_impairments_are_dropped(lossy):
@@ -132,7 +132,7 @@ def test_build_grid_counts_and_shares_identical_variants(lossy):
     assert {p.loss for p in by_sweep["outage"]} == {0.0}
     assert sorted({p.seed for p in g.points}) == [1, 2, 3]
     for t in g.tasks.values():
-        parse_scenario(t.data, "t")
+        parse_experiment(t.data, "t")
         assert t.adapt == (json.loads(t.key)["mode"] == "adaptive")
 
 

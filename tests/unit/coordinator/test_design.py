@@ -11,7 +11,7 @@ import scipy.linalg
 
 from cmda import models as M
 from cmda.models import Box
-from cmda.scenario.schema import parse_scenario
+from cmda.scenario.load import parse_experiment
 from coordinator import design as D
 
 WINGROCK = {
@@ -35,15 +35,15 @@ def scenario(**changes):
     data = copy.deepcopy(WINGROCK)
     for key, value in changes.items():
         data[key] = value
-    return parse_scenario(data, "design.yaml")
+    return parse_experiment(data, "design.yaml")
 
 
 # --------------------------------------------------------------------------- feature bound
 
 
 def test_feature_bound_wingrock_equals_analytic_corner_value():
-    scn = scenario()
-    a = scn.agents[0]
+    exp = scenario()
+    a = exp.agents[0]
     # threshold c = 0.1 * |x1|^3 at the corner = 0.1 * 27000 = 2700; beta(30, 15) = [30, 15, 450, 450, 27000]
     expected = float(np.linalg.norm([30.0, 15.0, 450.0, 450.0, 2700.0]))
     assert D.feature_bound(a.features, a.X, 10.0) == pytest.approx(expected, rel=1e-12)
@@ -51,18 +51,18 @@ def test_feature_bound_wingrock_equals_analytic_corner_value():
 
 def test_feature_bound_wingrock_in_radians_all_components_saturated():
     """``input_scale = pi/180``: every component of beta at the corner exceeds c = 0.1 * 30 pi/180."""
-    scn = scenario(features={"kind": "wingrock", "threshold": "auto", "input_scale": float(np.pi / 180),
+    exp = scenario(features={"kind": "wingrock", "threshold": "auto", "input_scale": float(np.pi / 180),
                              "output_scale": 2.0})
-    a = scn.agents[0]
+    a = exp.agents[0]
     c = 0.1 * 30 * np.pi / 180
     assert D.feature_bound(a.features, a.X, 10.0) == pytest.approx(2.0 * np.sqrt(5) * c, rel=1e-12)
 
 
 def test_feature_bound_asymmetric_box_uses_the_largest_magnitudes():
-    scn = scenario(constraints={"x": {"lo": [-5.0, -1.0], "hi": [2.0, 3.0]}, "u": {"lo": [-60.0], "hi": [60.0]}},
+    exp = scenario(constraints={"x": {"lo": [-5.0, -1.0], "hi": [2.0, 3.0]}, "u": {"lo": [-60.0], "hi": [60.0]}},
                    features={"kind": "wingrock", "threshold": 1000.0},
                    agents=[{"id": "a", "x0": [0.0, 0.0], "W": [[0, 0, 0, 0, 0]], "w_bound": 0.0}])
-    a = scn.agents[0]
+    a = exp.agents[0]
     # max at (x1, x2) = (-5, 3) or (-5, -1): |beta| = [5, 3, 15, 15, 125]
     assert D.feature_bound(a.features, a.X, 1.0) == pytest.approx(np.linalg.norm([5, 3, 15, 15, 125]), rel=1e-12)
 
@@ -76,8 +76,8 @@ def test_feature_bound_sin_t_is_one():
 
 
 def test_input_gain_bound_linear_is_spectral_norm_of_B():
-    scn = scenario()
-    a = scn.agents[0]
+    exp = scenario()
+    a = exp.agents[0]
     assert D.input_gain_bound(a.model, a.X, a.U) == pytest.approx(0.05, rel=1e-15)
     B = np.array([[1.0, 2.0], [0.0, 1.0], [3.0, -1.0]])
     m = M.linear_model(np.eye(3), B, 0.1)
@@ -109,8 +109,8 @@ def test_design_U_prime_and_w_prime_formulas():
         adaptation={"Gamma": Gamma, "epsilon": 0.5},
         agents=[{"id": "z", "x0": [0.5, -0.5], "W": [[0.1] * 5, [0.0, 0.2, 0.0, 0.0, 0.0]], "w_bound": 0.25}],
     )
-    scn = scenario(**data)
-    des = D.design_agent(scn, scn.agents[0])
+    exp = scenario(**data)
+    des = D.design_agent(exp, exp.agents[0])
     # phi saturates at 1 only for |x| up to 1: beta(1, 1) = [1, 1, 1, 1, 1] -> delta_phi = sqrt(5)
     assert des.delta_phi == pytest.approx(np.sqrt(5), rel=1e-12)
     assert des.delta_g == pytest.approx(0.1, rel=1e-12)
@@ -121,33 +121,33 @@ def test_design_U_prime_and_w_prime_formulas():
     assert not des.U_prime_empty
     assert des.w_prime == pytest.approx(0.1 * 2.0 * 0.25 * np.sqrt(5), rel=1e-12)
     # tightening none: X_r = X, U_r = U'
-    np.testing.assert_array_equal(des.X_r.lo, scn.agents[0].X.lo)
+    np.testing.assert_array_equal(des.X_r.lo, exp.agents[0].X.lo)
     np.testing.assert_array_equal(des.U_r.lo, des.U_prime.lo)
     np.testing.assert_array_equal(des.U_r.hi, des.U_prime.hi)
 
 
 def test_design_paper_wingrock_numbers_leave_U_prime_empty():
     """With beta evaluated in degrees, Lemma 2's u^a_max ~ 2 * 2.87 * 2774 far exceeds |u| <= 60."""
-    scn = scenario()
-    des = D.design_agent(scn, scn.agents[0])
+    exp = scenario()
+    des = D.design_agent(exp, exp.agents[0])
     assert des.ua_max == pytest.approx(2 * 2.87 * np.linalg.norm([30, 15, 450, 450, 2700]), rel=1e-12)
     assert des.U_prime_empty
 
 
 def test_design_lqr_terminal_weight_is_the_dare_solution():
-    scn = scenario()
-    des = D.design_agent(scn, scn.agents[0])
-    A, B = scn.agents[0].model.A, scn.agents[0].model.B
+    exp = scenario()
+    des = D.design_agent(exp, exp.agents[0])
+    A, B = exp.agents[0].model.A, exp.agents[0].model.B
     P = scipy.linalg.solve_discrete_are(A, B, np.eye(2), 0.1 * np.eye(1))
     np.testing.assert_allclose(des.Qf, P, rtol=1e-8)
 
 
 def test_design_given_tightening_and_matrix_weights():
-    scn = scenario(tightening={"mode": "given", "x": {"lo": [-20.0, -10.0], "hi": [20.0, 10.0]},
+    exp = scenario(tightening={"mode": "given", "x": {"lo": [-20.0, -10.0], "hi": [20.0, 10.0]},
                                "u": {"lo": [-50.0], "hi": [40.0]}},
                    mpc={"horizon": 20, "Q": [2.0, 3.0], "R": 0.5, "Qf": 7.0},
                    governor={"horizon": 10, "Q": [[1.0, 0.1], [0.1, 2.0]], "R": 0.2})
-    des = D.design_agent(scn, scn.agents[0])
+    des = D.design_agent(exp, exp.agents[0])
     np.testing.assert_array_equal(des.X_r.lo, [-20.0, -10.0])
     np.testing.assert_array_equal(des.U_r.hi, [40.0])
     np.testing.assert_array_equal(des.Q_mpc, np.diag([2.0, 3.0]))
@@ -160,11 +160,11 @@ def test_design_given_tightening_and_matrix_weights():
 
 
 def test_nominal_agent_has_no_W():
-    scn = scenario()
-    na = D.nominal(scn.agents[0])
+    exp = scenario()
+    na = D.nominal(exp.agents[0])
     assert not hasattr(na, "W")
     assert "W" not in {f.name for f in dataclasses.fields(D.NominalAgent)}
-    des = D.design_agent(scn, scn.agents[0])
+    des = D.design_agent(exp, exp.agents[0])
     assert not hasattr(des.agent, "W")
 
 
@@ -172,7 +172,7 @@ def test_design_does_not_depend_on_W():
     s1 = scenario()
     data = copy.deepcopy(WINGROCK)
     data["agents"][0]["W"] = [[-5.0, 0.0, 9.0, 1.0, 100.0]]
-    s2 = parse_scenario(data, "design.yaml")
+    s2 = parse_experiment(data, "design.yaml")
     d1, d2 = D.design_agent(s1, s1.agents[0]), D.design_agent(s2, s2.agents[0])
     for name in ("delta_phi", "delta_g", "ua_max", "w_prime"):
         assert getattr(d1, name) == getattr(d2, name)
