@@ -20,12 +20,11 @@ Sinks (``mode``):
 * ``none``  -> decode and count only.
 
 :func:`run_dashboard` attaches a dashboard to a :class:`cmda.transport.Transport`;
-:func:`main` is ``cmda dashboard`` / ``python -m cmda.dashboard``.
+``cmda dashboard`` is :mod:`cmda.commands.dashboard`.
 """
 
 from __future__ import annotations
 
-import argparse
 import os
 import queue
 import re
@@ -703,65 +702,3 @@ def run_dashboard(run_id: str, *, transport: Any, mode: str = "save", rrd_path: 
             dash.handle(key, payload)
         dash.close()
     return dash
-
-
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="cmda dashboard", description="Live Rerun dashboard of a cmda run "
-                                "(subscribes to cmda/<run>/tel/** over Zenoh).")
-    p.add_argument("--run-id", required=True)
-    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="Zenoh endpoint to connect to, e.g. tcp/HOST:PORT (repeatable)")
-    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                   help="Zenoh endpoint to listen on (default tcp/127.0.0.1:0)")
-    p.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 config file")
-    p.add_argument("--viewer", choices=MODES, default="spawn",
-                   help="save: write --out; serve: web viewer on 127.0.0.1 (+ --out if given); "
-                        "spawn: native viewer, or save when there is no display (default)")
-    p.add_argument("--out", metavar="FILE.rrd", help="the .rrd to write (default <run-id>.rrd for save/spawn)")
-    p.add_argument("--grpc-port", type=int, help="serve/spawn: gRPC port (default: a free one / 9876)")
-    p.add_argument("--web-port", type=int, help="serve: web viewer port (default: a free one)")
-    p.add_argument("--flush-every", type=int, default=256, help="rows buffered per entity before send_columns")
-    p.add_argument("--ready-file", metavar="FILE", help="create FILE once subscribed (for launchers)")
-    return p
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
-    from cmda.transport.zenoh import ZenohTransport
-
-    stop = threading.Event()
-
-    def on_signal(signum: int, _frame: object) -> None:
-        if stop.is_set():  # a second signal while closing: leave at once (the .rrd has no footer then)
-            os._exit(128 + signum)
-        stop.set()
-
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    transport = ZenohTransport(f"dashboard-{os.getpid()}", listen=args.listen or None,
-                               connect=args.connect or None, config_file=args.zenoh_config)
-    t0 = time.monotonic()
-
-    def ready(d: Dashboard) -> None:
-        where = d.viewer_url or d.rrd_path or d.grpc_url or "nowhere (mode none)"
-        print(f"dashboard: ready run={args.run_id} mode={d.mode} -> {where}", flush=True)
-        if args.ready_file:
-            with open(args.ready_file, "w") as f:
-                f.write(f"{where}\n")
-
-    try:
-        dash = run_dashboard(args.run_id, transport=transport, mode=args.viewer, rrd_path=args.out, stop=stop,
-                             on_ready=ready, grpc_port=args.grpc_port, web_port=args.web_port,
-                             flush_every=args.flush_every)
-    finally:
-        transport.close()
-        for s, h in old.items():
-            signal.signal(s, h)
-    print(f"dashboard: stopped after {time.monotonic() - t0:.1f} s: received={dash.received} "
-          f"dropped={dash.dropped} ignored={dash.ignored} overflow={dash.overflow} "
-          f"samples={dash.samples} agents={dash.agents}" + (f" rrd={dash.rrd_path}" if dash.rrd_path else ""),
-          flush=True)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -4,16 +4,18 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Mapping
 
 from agent.node import AgentNode
 from cmda.scenario.experiment import Experiment
 from cmda.transport.inproc import InprocBus, InprocTransport
+from cmda.wire import keys
+from coordinator.design import AgentDesign
 from coordinator.node import CoordinatorNode
 
 
 class RunFailed(RuntimeError):
-    pass
+    """The run did not produce a result (a node failed, the launch failed, a solver gave up)."""
 
 
 @dataclass
@@ -25,13 +27,14 @@ class InprocRun:
 
 def run_inproc(exp: Experiment, run_id: str, *, adapt: bool = True, steps: int | None = None,
                observer: Callable[[str, bytes], None] | None = None,
-               progress: Callable[[int], None] | None = None, replay_links: Path | None = None) -> InprocRun:
+               progress: Callable[[int], None] | None = None, replay_links: Path | None = None,
+               designs: Mapping[str, AgentDesign] | None = None) -> InprocRun:
     bus = InprocBus()
     if observer is not None:
-        InprocTransport(bus, "observer").subscribe(f"cmda/{run_id}/tel/**", observer)
+        InprocTransport(bus, "observer").subscribe(keys.all_telemetry(run_id), observer)
     from cmda.transport.emulated import agent_uplink, coordinator_downlinks
 
-    coord = CoordinatorNode(exp, InprocTransport(bus, "coordinator"), run_id, adapt=adapt,
+    coord = CoordinatorNode(exp, InprocTransport(bus, "coordinator"), run_id, adapt=adapt, designs=designs,
                             downlinks=coordinator_downlinks(exp, replay_links))
     agents = [AgentNode(exp, a.id, InprocTransport(bus, a.id), run_id, adapt=adapt, steps=steps,
                         uplink=agent_uplink(exp, a.id, replay_links)) for a in exp.agents]

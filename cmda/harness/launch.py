@@ -155,7 +155,7 @@ class Launch:
             steps[keys.last_chunk(key)] = msg.header.step + 1
             on_step(min(steps.values()) if len(steps) == self.n_agents else 0)
 
-        tr.subscribe(f"cmda/{self.run_id}/tel/agent/*", on_sample)
+        tr.subscribe(keys.telemetry_of_kind(self.run_id, "agent"), on_sample)
         return tr
 
     def run(self, agent_ids: list[str], on_progress=None, on_step=None) -> None:

@@ -52,7 +52,6 @@ def merge(exp: Experiment, c_arr: dict[str, np.ndarray], agents: dict[str, tuple
 
 def agent_metrics(exp: Experiment, aid: str, traj: dict[str, np.ndarray], counters: dict[str, Any]) -> dict[str, Any]:
     a = exp.agent(aid)
-    d, m = a.model.d, a.model.m
     Q, R = a.mpc.Q, a.mpc.R
     x, xr, u, ur = (traj[f"{aid}/{k}"] for k in ("x", "x_ref", "u", "u_ref"))
     T = u.shape[0]

@@ -1,4 +1,4 @@
-"""``cmda sweep``: the intermittent-channel study (loss rate, burstiness, outages x fallback policy).
+"""The intermittent-channel study behind ``cmda sweep`` (loss rate, burstiness, outages x fallback policy).
 
 For every point of the grid the scenario's YAML data is copied and changed in three places only:
 
@@ -21,7 +21,7 @@ For every point of the grid the scenario's YAML data is copied and changed in th
 Sweeps: ``--loss`` (Bernoulli, L = 1), ``--burst`` (mean burst L at loss ``--burst-loss``) and
 ``--outage`` (blackouts of L steps starting at step 20). Identical variants (e.g. the burst sweep's
 L = 1 and the loss sweep at the same rate) are run once. Each run is an in-process lockstep run
-(:func:`cmda.runner.run_inproc`) in a ``spawn`` worker pool; only YAML dicts cross the process
+(:func:`cmda.harness.inproc.run_inproc`) in a ``spawn`` worker pool; only YAML dicts cross the process
 boundary. Outputs: ``sweep.csv`` (one row per run), ``summary.json`` (medians / quartiles per grid
 point, ``longest_outage_survived``) and ``cost_vs_loss.png``, ``cost_vs_burst.png``,
 ``outage.png``.
@@ -29,22 +29,17 @@ point, ``longest_outage_survived``) and ``cost_vs_loss.png``, ``cost_vs_burst.pn
 
 from __future__ import annotations
 
-import argparse
 import copy
 import csv
-import datetime as _dt
 import io
 import json
 import math
-import os
-import shutil
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
-from cmda.commands.base import CliError
 
 POLICIES: dict[str, dict[str, Any]] = {
     "buffer": {"plan_buffer": True, "fallback": "hold"},
@@ -117,6 +112,10 @@ class Point:
     mode: str
     seed: int
     key: str  # identifies the run (identical variants share it)
+
+
+class SweepFailed(RuntimeError):
+    """A run of the grid failed: the sweep writes no result."""
 
 
 @dataclass
@@ -226,7 +225,7 @@ def _run_task(task: Task) -> tuple[str, dict[str, Any] | None, str | None]:
 
 
 def run_tasks(tasks: list[Task], jobs: int, *, quiet: bool = True) -> dict[str, dict[str, Any]]:
-    """Run every task (``jobs`` spawn workers; ``jobs == 1``: in this process). Raises CliError on the first failure."""
+    """Run every task (``jobs`` spawn workers; ``jobs == 1``: in this process). Raises SweepFailed on the first failure."""
     results: dict[str, dict[str, Any]] = {}
     bar = None
     if not quiet:
@@ -239,7 +238,7 @@ def run_tasks(tasks: list[Task], jobs: int, *, quiet: bool = True) -> dict[str, 
         if err is not None:
             t = next(t for t in tasks if t.key == key)
             d = t.data
-            raise CliError(f"run failed ({_describe(d, t.adapt)}): {err}")
+            raise SweepFailed(f"run failed ({describe(d, t.adapt)}): {err}")
         results[key] = res
         if bar is not None:
             bar.update(1)
@@ -261,7 +260,7 @@ def run_tasks(tasks: list[Task], jobs: int, *, quiet: bool = True) -> dict[str, 
     return results
 
 
-def _describe(d: dict[str, Any], adapt: bool) -> str:
+def describe(d: dict[str, Any], adapt: bool) -> str:
     up = d["links"]["default"]["up"]
     rt = d["runtime"]
     return (f"seed {d['seed']}, {'adaptive' if adapt else 'baseline'}, loss {json.dumps(up['loss'])}, "
@@ -435,143 +434,10 @@ def write_plots(out: Path, scenario: str, summary: dict[str, Any]) -> list[Path]
     return paths
 
 
-# --------------------------------------------------------------------------- flags
-
-
-def _split(text: str, flag: str) -> list[str]:
-    items = [s.strip() for s in str(text).split(",")]
-    if not items or any(s == "" for s in items):
-        raise CliError(f"{flag}: expected a comma-separated list, got {text!r}")
-    return items
-
-
-def _numbers(text: str, flag: str, what: str, ok, conv=float) -> list:
-    vals = []
-    for s in _split(text, flag):
-        try:
-            v = conv(s)
-        except ValueError:
-            raise CliError(f"{flag}: expected {what}, got {s!r}") from None
-        if isinstance(v, float) and not math.isfinite(v) or not ok(v):
-            raise CliError(f"{flag}: expected {what}, got {s}")
-        vals.append(v)
-    return sorted(set(vals))
-
-
-def _int(text: str, flag: str, lo: int) -> int:
-    try:
-        v = int(str(text))
-    except ValueError:
-        raise CliError(f"{flag}: expected an integer >= {lo}, got {text!r}") from None
-    if v < lo:
-        raise CliError(f"{flag}: expected an integer >= {lo}, got {v}")
-    return v
-
-
-def parse_flags(args: argparse.Namespace) -> dict[str, Any]:
-    """Validate the sweep flags; every problem is a one-line ``CliError("--flag: expected …, got …")``."""
-    losses = ([] if str(args.loss).strip().lower() == "none" else
-              _numbers(args.loss, "--loss", "loss probabilities in [0, 1]", lambda v: 0.0 <= v <= 1.0))
-    try:
-        burst_loss = float(args.burst_loss)
-    except ValueError:
-        raise CliError(f"--burst-loss: expected a loss rate in (0, 1), got {args.burst_loss!r}") from None
-    if not (0.0 < burst_loss < 1.0):
-        raise CliError(f"--burst-loss: expected a loss rate in (0, 1), got {args.burst_loss}")
-    bursts = (_numbers(args.burst, "--burst", "mean burst lengths >= 1 (messages)", lambda v: v >= 1.0)
-              if args.burst is not None else [])
-    for L in bursts:
-        if L > 1 and burst_loss / (L * (1.0 - burst_loss)) > 1.0:
-            raise CliError(f"--burst: expected rate / (L (1 - rate)) <= 1 for the Gilbert chain with rate "
-                           f"--burst-loss {burst_loss:g}, got {burst_loss / (L * (1.0 - burst_loss)):.3g} for L = {L:g}")
-    outages = (_numbers(args.outage, "--outage", "outage lengths in steps (integers >= 0)", lambda v: v >= 0, int)
-               if args.outage is not None else [])
-    policies = _split(args.policy, "--policy")
-    bad = [p for p in policies if p not in POLICIES]
-    if bad:
-        raise CliError(f"--policy: expected a comma-separated subset of {', '.join(POLICIES)}, got {bad[0]!r}")
-    policies = list(dict.fromkeys(policies))
-    seeds = _int(args.seeds, "--seeds", 1)
-    jobs = _int(args.jobs, "--jobs", 1) if args.jobs is not None else (os.cpu_count() or 1)
-    steps = _int(args.steps, "--steps", 1) if args.steps is not None else None
-    if not (losses or bursts or outages):
-        raise CliError("--loss/--burst/--outage: expected at least one sweep, got none")
-    return {"losses": losses, "bursts": bursts, "burst_loss": burst_loss, "outages": outages, "policies": policies,
-            "seeds": seeds, "jobs": jobs, "steps": steps, "modes": ["adaptive", "baseline"] if args.compare else ["adaptive"]}
-
-
-def _fresh_out(path: Path) -> None:
-    if path.exists() and (not path.is_dir() or any(path.iterdir())):
-        raise CliError(f"--out: expected a new or empty directory, got existing {str(path)!r} (nothing was changed)")
-
-
-# --------------------------------------------------------------------------- command
-
-
-def _load_data(path: str) -> tuple[dict[str, Any], Any]:
-    import yaml
-
-    from cmda.scenario.errors import ScenarioError
-    from cmda.scenario.load import load_experiment
-
-    try:
-        exp = load_experiment(path)  # the one-line errors for a missing file or bad YAML / schema
-    except ScenarioError as exc:
-        raise CliError(str(exc)) from None
-    data = yaml.safe_load(Path(path).read_text())
-    return data, exp
-
-
-def cmd_sweep(args: argparse.Namespace) -> int:
-    from cmda.records import atomic_write_bytes
-    from cmda.scenario.errors import ScenarioError
-    from cmda.scenario.load import parse_experiment
-
-    flags = parse_flags(args)
-    data, exp = _load_data(args.scenario)
-    out = Path(args.out) if args.out else Path("runs") / f"sweep-{exp.name}-{_dt.datetime.now():%Y%m%d-%H%M%S}"
-    _fresh_out(out)
-    grid = build_grid(data, losses=flags["losses"], bursts=flags["bursts"], burst_loss=flags["burst_loss"],
-                      outages=flags["outages"], policies=flags["policies"], seeds=flags["seeds"],
-                      modes=flags["modes"], steps=flags["steps"])
-    tasks = list(grid.tasks.values())
-    for t in tasks:  # every variant is valid before anything runs
-        try:
-            parse_experiment(t.data, exp.source)
-        except ScenarioError as exc:
-            raise CliError(f"sweep variant ({_describe(t.data, t.adapt)}): {exc}") from None
-    if not args.quiet:
-        print(f"cmda sweep: {exp.name}: {len(grid.points)} runs in the grid, {len(tasks)} distinct, "
-              f"{min(flags['jobs'], len(tasks))} worker(s)", file=sys.stderr)
-    work = out.with_name(out.name + ".partial")
-    if work.exists():
-        shutil.rmtree(work)
-    work.mkdir(parents=True)
-    t0 = time.perf_counter()
-    try:
-        results = run_tasks(tasks, flags["jobs"], quiet=args.quiet)
-        agent_ids = [a.id for a in exp.agents]
-        rows = make_rows(grid, results, agent_ids)
-        atomic_write_bytes(work / "sweep.csv", csv_bytes(rows, agent_ids))
-        summary = build_summary(exp, args, flags, rows, n_tasks=len(tasks), wall_s=time.perf_counter() - t0)
-        atomic_write_bytes(work / "summary.json", json.dumps(summary, indent=2).encode())
-        write_plots(work, exp.name, summary)
-    except BaseException:
-        shutil.rmtree(work, ignore_errors=True)
-        print("cmda: sweep: no result written", file=sys.stderr)
-        raise
-    if out.exists():
-        out.rmdir()
-    work.rename(out)
-    print_table(summary, sys.stdout)
-    print(f"outputs in {out}")
-    return 0
-
-
-def build_summary(exp, args: argparse.Namespace, flags: dict[str, Any], rows: list[dict[str, Any]], *,
+def build_summary(exp, source: str, flags: dict[str, Any], rows: list[dict[str, Any]], *,
                   n_tasks: int, wall_s: float) -> dict[str, Any]:
     summary: dict[str, Any] = {
-        "scenario": exp.name, "source": str(args.scenario), "base_seed": exp.seed,
+        "scenario": exp.name, "source": source, "base_seed": exp.seed,
         "steps": flags["steps"] if flags["steps"] is not None else exp.steps, "dt": exp.dt,
         "grid": {"loss": flags["losses"], "burst": flags["bursts"], "burst_loss": flags["burst_loss"],
                  "outage": flags["outages"], "outage_start_step": OUTAGE_START_STEP,
@@ -611,27 +477,3 @@ def print_table(summary: dict[str, Any], fh) -> None:
             print(f"{policy + ' (' + mode + ')':>24s} " + " ".join(vals), file=fh)
     if "longest_outage_survived" in summary:
         print(f"longest outage survived (steps): {summary['longest_outage_survived']}", file=fh)
-
-
-def add_parser(subparsers) -> argparse.ArgumentParser:
-    p = subparsers.add_parser(
-        "sweep", help="the intermittent-channel study: loss rate, burstiness and outages x fallback policy",
-        description="Run a scenario over a grid of emulated channels (in-process, lockstep, worker processes) and "
-                    "write sweep.csv, summary.json and plots.")
-    p.add_argument("scenario")
-    p.add_argument("--loss", default=DEFAULT_LOSS, metavar="P,P,..",
-                   help=f"Bernoulli loss rates on both links (default {DEFAULT_LOSS}; 'none': no loss sweep)")
-    p.add_argument("--seeds", default="20", metavar="K", help="seeds per grid point: scenario seed + 0..K-1 (default 20)")
-    p.add_argument("--burst", metavar="L,L,..", help="mean burst lengths for the burstiness sweep (at --burst-loss)")
-    p.add_argument("--burst-loss", default="0.2", metavar="P", help="loss rate of the burstiness sweep (default 0.2)")
-    p.add_argument("--policy", default="buffer,hold,zero", metavar="NAME,..",
-                   help="buffer (plan buffer, then hold), hold (no buffer, hold), zero (no buffer, u = 0)")
-    p.add_argument("--outage", metavar="L,L,..",
-                   help=f"blackout lengths in steps on both links, from step {OUTAGE_START_STEP} (0: none)")
-    p.add_argument("--compare", action="store_true", help="also run the baseline (no adaptation) for every point")
-    p.add_argument("--steps", type=int, metavar="N", help="steps per run (default: the scenario's)")
-    p.add_argument("--jobs", metavar="J", help="worker processes (default: the number of CPUs)")
-    p.add_argument("--out", metavar="DIR", help="output directory (default runs/sweep-<scenario>-<time>/)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar, no grid summary on stderr")
-    p.set_defaults(fn=cmd_sweep)
-    return p

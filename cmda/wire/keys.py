@@ -34,6 +34,10 @@ def all_obs(run: str) -> str:
     return f"{ROOT}/{_check(run, 'run id')}/obs/*"
 
 
+def telemetry_of_kind(run: str, kind: str) -> str:
+    return f"{ROOT}/{_check(run, 'run id')}/tel/{_check(kind, 'telemetry kind')}/*"
+
+
 def all_telemetry(run: str) -> str:
     return f"{ROOT}/{_check(run, 'run id')}/tel/**"
 

@@ -106,7 +106,8 @@ def test_web_viewer_renders_the_dashboard_in_headless_chromium(tmp_path: Path) -
         dbg = free_port()
         chrome = subprocess.Popen(
             [chrome_bin, "--headless", "--no-sandbox", "--remote-debugging-address=127.0.0.1",
-             f"--remote-debugging-port={dbg}", f"--user-data-dir={tmp_path / 'profile'}", "--no-first-run",
+             f"--remote-debugging-port={dbg}", "--remote-allow-origins=*", f"--user-data-dir={tmp_path / 'profile'}",
+             "--no-first-run",
              "--use-angle=swiftshader", "--enable-unsafe-swiftshader", f"--window-size={WIDTH},{HEIGHT}",
              "about:blank"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
         tabs = None

@@ -34,7 +34,7 @@ def _fixture_argv(run: str, out: Path, *, port: int, steps: int, period: float, 
 
 
 def _dashboard_argv(run: str, port: int, rrd: Path) -> list[str]:
-    return [sys.executable, "-m", "cmda.dashboard", "--run-id", run, "--connect", f"tcp/127.0.0.1:{port}",
+    return [sys.executable, "-m", "cmda.cli", "dashboard", "--run-id", run, "--connect", f"tcp/127.0.0.1:{port}",
             "--viewer", "save", "--out", str(rrd), "--flush-every", "32"]
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import csv
 import io
 import json
@@ -13,6 +12,7 @@ import pytest
 import yaml
 
 from cmda import cli
+from cmda.commands import sweep as sweep_cmd
 from cmda.harness import sweep
 from cmda.scenario.load import parse_experiment
 from netem.config import LinkConfig
@@ -237,16 +237,15 @@ def test_missing_scenario(capsys, tmp_path):
 
 
 def test_parse_flags_defaults():
-    ap = argparse.ArgumentParser()
-    sweep.add_parser(ap.add_subparsers())
-    args = ap.parse_args(["sweep", "x.yaml"])
-    f = sweep.parse_flags(args)
+    ap, mod = cli.command_parser("sweep")
+    assert mod is sweep_cmd
+    args = ap.parse_args(["x.yaml"])
+    f = sweep_cmd.parse_flags(args)
     assert f["losses"] == [0.0, 0.1, 0.2, 0.3, 0.4, 0.5]
     assert f["policies"] == ["buffer", "hold", "zero"]
     assert (f["seeds"], f["bursts"], f["outages"], f["modes"], f["burst_loss"]) == (20, [], [], ["adaptive"], 0.2)
     assert f["jobs"] >= 1
-    assert args.fn is sweep.cmd_sweep
-    f = sweep.parse_flags(ap.parse_args(["sweep", "x.yaml", "--loss", "none", "--outage", "10,0,10", "--compare"]))
+    f = sweep_cmd.parse_flags(ap.parse_args(["x.yaml", "--loss", "none", "--outage", "10,0,10", "--compare"]))
     assert (f["losses"], f["outages"], f["modes"]) == ([], [0, 10], ["adaptive", "baseline"])
 
 

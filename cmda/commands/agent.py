@@ -1,0 +1,81 @@
+"""``cmda agent SCENARIO --id ID``: one agent node (``--state-file`` keeps its learned weights)."""
+
+from __future__ import annotations
+
+import argparse
+import threading
+import time
+from pathlib import Path
+
+from cmda.commands.base import (
+    CliError,
+    ExitCode,
+    add_zenoh_arguments,
+    load_experiment,
+    open_zenoh,
+    positive_steps,
+    run_id,
+    stop_event,
+)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario")
+    p.add_argument("--id", required=True)
+    add_zenoh_arguments(p)
+    p.add_argument("--record-dir", metavar="DIR")
+    p.add_argument("--no-adapt", action="store_true")
+    p.add_argument("--steps", type=int)
+    p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
+    p.add_argument("--time-scale", type=float, default=1.0)
+    p.add_argument("--wait", type=float, default=120.0, help="seconds to wait for the coordinator")
+    p.add_argument("--state-file", metavar="FILE.npz",
+                   help="persist (step, x, K) after every step and resume from it after a restart")
+
+
+def run(args: argparse.Namespace) -> int:
+    from agent.node import AgentNode
+    from cmda.transport.emulated import agent_uplink
+    from cmda.wire import keys
+
+    positive_steps(args.steps)
+    exp = load_experiment(args.scenario, args.seed)
+    ids = [a.id for a in exp.agents]
+    if args.id not in ids:
+        raise CliError(f"--id: expected one of {ids}, got {args.id!r}")
+    rid = run_id(args.run_id or exp.name)
+    stop = stop_event()
+    tr = open_zenoh(f"agent-{args.id}", args, listen_default=None)
+    try:
+        try:
+            uplink = agent_uplink(exp, args.id, args.replay_links)
+        except FileNotFoundError as exc:
+            raise CliError(str(exc)) from None
+        node = AgentNode(exp, args.id, tr, rid, adapt=not args.no_adapt, steps=args.steps, clock=args.clock,
+                         time_scale=args.time_scale, uplink=uplink, state_file=args.state_file)
+        try:
+            if node.resume():
+                print(f"agent {args.id}: resumed at step {node.resumed_from} (learned weights restored)", flush=True)
+        except (ValueError, OSError, KeyError) as exc:
+            raise CliError(f"--state-file: {exc}") from None
+        # wait for the coordinator's liveliness token before starting (agents may start first)
+        seen = threading.Event()
+        tr.watch_liveliness(keys.all_alive(rid, "coordinator"), lambda k, alive: alive and seen.set())
+        t_end = time.monotonic() + args.wait
+        while not seen.is_set() and not stop.is_set():
+            if time.monotonic() > t_end:
+                raise CliError(f"agent {args.id}: no coordinator for run {rid!r} within {args.wait:g} s")
+            seen.wait(0.1)
+        if stop.is_set():
+            return ExitCode.INTERRUPTED
+        runner = threading.Thread(target=node.run, daemon=True)
+        runner.start()
+        while runner.is_alive() and not stop.is_set():
+            runner.join(0.1)
+        if args.record_dir and node.done:
+            node.save(Path(args.record_dir))
+        for e in node.events:
+            print(f"agent {args.id}: {e['level']}: {e['text']}", flush=True)
+    finally:
+        tr.close()
+    return ExitCode.OK if node.done else ExitCode.INTERRUPTED

@@ -1,0 +1,24 @@
+"""``cmda check SCENARIO``: which of the paper's assumptions hold (exit 1 when not runnable)."""
+
+from __future__ import annotations
+
+import argparse
+
+from cmda.commands.base import ExitCode, load_experiment
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario")
+
+
+def run(args: argparse.Namespace) -> int:
+    from cmda.harness import assumptions
+
+    exp = load_experiment(args.scenario)
+    rows = assumptions.report(exp)
+    print(f"scenario {exp.name} ({exp.source}):")
+    print(assumptions.format_rows(rows))
+    ok = sum(1 for r in rows if r.holds)
+    runnable = assumptions.runnable(rows)
+    print(f"{ok} of {len(rows)} checks hold; {'runnable' if runnable else 'NOT runnable'}")
+    return ExitCode.OK if runnable else ExitCode.FAILED

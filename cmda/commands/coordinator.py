@@ -1,0 +1,57 @@
+"""``cmda coordinator SCENARIO``: the coordinator node, by hand, on this machine or another."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from cmda.commands.base import (
+    DEFAULT_ENDPOINT,
+    CliError,
+    ExitCode,
+    add_zenoh_arguments,
+    load_experiment,
+    open_zenoh,
+    run_id,
+    stop_event,
+)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario")
+    add_zenoh_arguments(p)
+    p.add_argument("--record-dir", metavar="DIR", help="write the node's record here when it finishes")
+    p.add_argument("--no-adapt", action="store_true")
+    p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep",
+                   help="the agents' clock (decides how emulated links deliver)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from cmda.transport.emulated import coordinator_downlinks
+    from coordinator.node import CoordinatorNode
+
+    exp = load_experiment(args.scenario, args.seed)
+    rid = run_id(args.run_id or exp.name)
+    stop = stop_event()
+    # by hand, the coordinator listens on tcp/127.0.0.1:7447 unless told where (or given a config)
+    tr = open_zenoh("coordinator", args,
+                    listen_default=None if (args.connect or args.zenoh_config) else [DEFAULT_ENDPOINT])
+    try:
+        try:
+            downlinks = coordinator_downlinks(exp, args.replay_links)
+        except FileNotFoundError as exc:
+            raise CliError(str(exc)) from None
+        node = CoordinatorNode(exp, tr, rid, adapt=not args.no_adapt, downlinks=downlinks, clock=args.clock)
+        print(f"coordinator: run {rid}, serving {[a.id for a in exp.agents]}", flush=True)
+        node.run(stop)
+        if args.record_dir:
+            node.save(Path(args.record_dir))
+        for e in node.events:
+            print(f"coordinator: {e['level']}: {e['text']}", flush=True)
+    finally:
+        tr.close()
+    if node.failed:
+        print(f"cmda coordinator: {node.failed}", file=sys.stderr)
+        return ExitCode.FAILED
+    return ExitCode.OK if node.done else ExitCode.INTERRUPTED

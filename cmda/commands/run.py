@@ -1,0 +1,150 @@
+"""``cmda run SCENARIO``: run a scenario, print the assumption report, write the outputs.
+
+Over Zenoh by default (one process per node, :mod:`cmda.harness.launch`), or in-process.
+``--compare`` runs adaptive and baseline with the same scenario and seed. The outputs are
+written into ``DIR.partial`` and renamed to ``DIR`` only when everything succeeded; a run
+that fails leaves ``DIR.failed`` (logs only).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import shutil
+import signal
+import sys
+from pathlib import Path
+from typing import Any
+
+from cmda.commands.base import CliError, fresh_output_dir, load_experiment, positive_steps
+
+
+def add_arguments(r: argparse.ArgumentParser) -> None:
+    r.add_argument("scenario")
+    r.add_argument("--out", metavar="DIR", help="output directory (default runs/<scenario>-<time>/)")
+    r.add_argument("--transport", choices=["zenoh", "inproc"], default="zenoh")
+    g = r.add_mutually_exclusive_group()
+    g.add_argument("--no-adapt", action="store_true", help="baseline: the same tube MPC without adaptation")
+    g.add_argument("--compare", action="store_true", help="run adaptive and baseline with the same scenario and seed")
+    r.add_argument("--steps", type=int, help="number of steps (default: the scenario's)")
+    r.add_argument("--seed", type=int, help="override the scenario seed")
+    r.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
+    r.add_argument("--time-scale", type=float, default=1.0, metavar="S", help="realtime: tick every dt/S seconds")
+    r.add_argument("--viewer", choices=["spawn", "serve", "save", "none"], default="save",
+                   help="Rerun dashboard: save run.rrd (default), serve the web viewer, spawn the native viewer")
+    r.add_argument("--zenoh-config", metavar="FILE.json5")
+    r.add_argument("--replay-links", metavar="RUN_DIR",
+                   help="replay the realised link traces of an earlier run instead of drawing new fates")
+    r.add_argument("--quiet", action="store_true", help="no progress bar, no assumption table")
+
+
+def _sigterm_as_interrupt() -> None:
+    """SIGTERM to ``cmda run`` behaves like Ctrl-C: ``<out>.failed`` is left, not ``<out>.partial``."""
+
+    def handler(signum, frame):  # noqa: ARG001
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, handler)
+
+
+def _execute_mode(exp: Any, args: argparse.Namespace, work: Path, mode: str, designs: Any) -> Any:
+    from cmda.harness.execute import RunFailed, execute, replay_dir
+
+    total = args.steps if args.steps is not None else exp.steps
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, desc=f"{exp.name} ({mode}, {args.transport})", unit="step", leave=True,
+                   file=sys.stderr, dynamic_ncols=True)
+    seen = [0]
+
+    def progress(k: int) -> None:  # Zenoh: called on a Zenoh thread, only store
+        seen[0] = max(seen[0], k)
+        if args.transport == "inproc":
+            poll()
+
+    def poll() -> None:
+        if bar is not None and bar.n != seen[0]:
+            bar.n = seen[0]
+            bar.refresh()
+
+    try:
+        res = execute(exp, Path(args.scenario), work, mode=mode, transport=args.transport, clock=args.clock,
+                      time_scale=args.time_scale, steps=args.steps, viewer=args.viewer,
+                      zenoh_config=args.zenoh_config, replay_links=replay_dir(args.replay_links, mode),
+                      designs=designs, progress=None if args.quiet else progress, poll=poll,
+                      keep_viewer=not args.quiet and sys.stdin.isatty())
+    except RunFailed as exc:
+        raise CliError(str(exc)) from None
+    if bar is not None:
+        bar.n = total
+        bar.refresh()
+        bar.close()
+    return res
+
+
+def run(args: argparse.Namespace) -> int:
+    from cmda.harness import assumptions, report
+    from cmda.harness.figures import write_figures
+    from coordinator.design import design_all
+
+    positive_steps(args.steps)
+    _sigterm_as_interrupt()
+    exp = load_experiment(args.scenario, args.seed)
+    out = Path(args.out) if args.out else Path("runs") / f"{exp.name}-{_dt.datetime.now():%Y%m%d-%H%M%S}"
+    fresh_output_dir(out)
+    if args.transport == "inproc" and args.clock == "realtime":
+        raise CliError("--clock realtime: expected --transport zenoh (the in-process runner is lockstep), got inproc")
+    designs = design_all(exp)
+    rows = assumptions.report(exp, designs)
+    if not args.quiet:
+        print(f"cmda: scenario {exp.name} ({exp.source}): assumptions", file=sys.stderr)
+        print(assumptions.format_rows(rows), file=sys.stderr)
+    if not assumptions.runnable(rows):
+        bad = [r.detail for r in rows if r.name == "governor feasible" and not r.holds]
+        raise CliError(f"{exp.source}: governor: {bad[0]}")
+    modes = ["adaptive", "baseline"] if args.compare else (["baseline"] if args.no_adapt else ["adaptive"])
+    work = out.with_name(out.name + ".partial")
+    if work.exists():
+        shutil.rmtree(work)
+    work.mkdir(parents=True)
+    try:
+        results = {}
+        for mode in modes:
+            sub = work / mode if args.compare else work
+            results[mode] = _execute_mode(exp, args, sub, mode, designs)
+        if args.compare:
+            for mode in modes:
+                report.write_outputs(work / mode, exp, results[mode].traj, results[mode].metrics, figures=False)
+            write_figures(work / "figures", exp, results["adaptive"].traj, baseline=results["baseline"].traj)
+        else:
+            r = results[modes[0]]
+            report.write_outputs(work, exp, r.traj, r.metrics)
+    except BaseException:
+        failed = out.with_name(out.name + ".failed")
+        if failed.exists():
+            shutil.rmtree(failed)
+        work.rename(failed)
+        print(f"cmda: no result written; logs are in {failed}", file=sys.stderr)
+        raise
+    if out.exists():
+        out.rmdir()
+    work.rename(out)
+    _summary(results, out)
+    return 0
+
+
+def _summary(results: dict[str, Any], out: Path) -> None:
+    for mode, r in results.items():
+        for aid, m in r.metrics["agents"].items():
+            print(f"{mode:9s} {aid}: final_error={m['final_error']:.4g} tail_rms={m['tail_rms']:.4g} "
+                  f"cost={m['cost']:.4g} weight_error={m['weight_error']:.4g} "
+                  f"max_state_violation={m['max_state_violation']:.3g} saturated_steps={m['saturated_steps']}")
+        for aid, links in r.metrics.get("links", {}).items():
+            for d, c in links.items():
+                if c:
+                    print(f"{mode:9s} {aid}/{d}: sent={c['sent']} delivered={c['delivered']} dropped={c['dropped']} "
+                          f"duplicated={c['duplicated']} in_flight={c['in_flight']} "
+                          f"loss={c['realised_loss_rate']:.3f} mean_burst={c['mean_burst']:.2f}")
+    print(f"outputs in {out}")

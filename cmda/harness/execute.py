@@ -1,0 +1,95 @@
+"""One mode of one run (adaptive or baseline), in-process or over Zenoh, merged into results.
+
+:func:`execute` drives the nodes (``inproc``: on one bus in this process; ``zenoh``: one
+process per node via :mod:`cmda.harness.launch`), then reads the node records and builds the
+trajectories and metrics. The caller owns the output folder and the terminal.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from cmda.harness import report
+from cmda.harness.inproc import RunFailed, run_inproc, save_nodes
+from cmda.scenario.experiment import Experiment
+from coordinator.design import AgentDesign
+
+__all__ = ["ModeResult", "RunFailed", "execute", "replay_dir", "run_id_for"]
+
+@dataclass(frozen=True)
+class ModeResult:
+    traj: dict[str, np.ndarray]
+    metrics: dict[str, Any]
+
+
+def run_id_for(exp: Experiment, mode: str) -> str:
+    rid = re.sub(r"[^A-Za-z0-9_\-]", "-", f"{exp.name}-{mode}-{os.getpid()}-{int(time.time())}")
+    return rid[:64]
+
+
+def execute(exp: Experiment, scenario_path: Path, work: Path, *, mode: str, transport: str, clock: str,
+            time_scale: float, steps: int | None, viewer: str, zenoh_config: str | None,
+            replay_links: str | None = None, designs: Mapping[str, AgentDesign] | None = None,
+            progress: Callable[[int], None] | None = None, poll: Callable[[], None] | None = None,
+            keep_viewer: bool = False) -> ModeResult:
+    """Run ``mode`` of ``exp`` with its records in ``work/nodes``; raises :class:`RunFailed`.
+
+    ``progress(k)`` is called with the number of steps every agent has completed (in-process:
+    on this thread; Zenoh: ``poll()`` is called on this thread while the launch runs and
+    ``progress`` from a Zenoh thread, so it must only store).
+    """
+    adapt = mode == "adaptive"
+    nodes = work / "nodes"
+    run_id = run_id_for(exp, mode)
+    if transport == "inproc":
+        observer = None
+        dash = None
+        if viewer != "none":
+            from cmda.dashboard import Dashboard
+
+            work.mkdir(parents=True, exist_ok=True)
+            dash = Dashboard(run_id, mode=viewer, rrd_path=str(work / "run.rrd"))
+            observer = dash.handle
+        try:
+            run = run_inproc(exp, run_id, adapt=adapt, steps=steps, observer=observer, progress=progress,
+                             replay_links=Path(replay_links) if replay_links else None, designs=designs)
+        except (RunFailed, FileNotFoundError) as exc:
+            raise RunFailed(str(exc)) from None
+        finally:
+            if dash is not None:
+                dash.close()
+        save_nodes(run, nodes)
+    else:
+        from cmda.harness.launch import Launch, LaunchFailed
+
+        launch = Launch(scenario_path, run_id, work, adapt=adapt, steps=steps, clock=clock, time_scale=time_scale,
+                        viewer=viewer, zenoh_config=zenoh_config, seed=exp.seed, replay_links=replay_links,
+                        keep_viewer=keep_viewer)
+        try:
+            launch.run([a.id for a in exp.agents], on_progress=poll, on_step=progress)
+        except LaunchFailed as exc:
+            raise RunFailed(f"run failed: {exc}") from None
+    c_arr, c_meta, agents = report.load_nodes(nodes, exp)
+    if c_meta.get("failed"):
+        raise RunFailed(f"run failed: {c_meta['failed']}")
+    traj = report.merge(exp, c_arr, agents)
+    met = report.build_metrics(exp, mode, transport, clock, traj, c_meta, agents)
+    return ModeResult(traj, met)
+
+
+def replay_dir(replay_links: str | None, mode: str) -> str | None:
+    """``--replay-links RUN``: the recorded link traces of an earlier run (its ``nodes/``)."""
+    if not replay_links:
+        return None
+    base = Path(replay_links)
+    for cand in (base / "nodes", base / mode / "nodes", base):
+        if any(cand.glob("link-*.json.gz")):
+            return str(cand)
+    raise RunFailed(f"--replay-links: expected a run directory with recorded link traces, got {str(base)!r}")
