@@ -8,8 +8,7 @@ import numpy as np
 
 from agent import adaptive
 from agent.plant import plant_step
-from cmda.models import Features, Model
-from cmda.models import Box
+from cmda.models import Box, Features, Model
 
 
 @dataclass(frozen=True)
@@ -70,4 +69,5 @@ def step(p: AgentParams, s: AgentState, u_m: np.ndarray, apply_adaptive: bool = 
         g = p.model.input_jacobian(s.x, u)
         u_tilde = adaptive.innovation(s.K @ phi, g, x_next, p.model.step(s.x, u))
         K_next = adaptive.weight_update(s.K, phi, u_tilde, p.Gamma, p.epsilon)
-    return AgentState(s.step + 1, x_next, K_next), StepOutput(phi, u_a, np.asarray(u_m, float), u, saturated, x_next, K_next)
+    out = StepOutput(phi, u_a, np.asarray(u_m, float), u, saturated, x_next, K_next)
+    return AgentState(s.step + 1, x_next, K_next), out

@@ -19,13 +19,13 @@ import numpy as np
 from agent import adaptive
 from agent import buffer as buf
 from agent.core import AgentParams, AgentState, StepOutput, adaptive_component, initial_state, step
-from cmda.wire import codec, keys
-from cmda.wire.messages import AgentInfo, AgentTelemetry, Command, Envelope, Event, Observation
 from cmda.node.base import NodeBase
 from cmda.records import percentiles, save_record
 from cmda.scenario.experiment import Experiment
 from cmda.transport.base import Transport
 from cmda.transport.inproc import InprocTransport
+from cmda.wire import codec, keys
+from cmda.wire.messages import AgentInfo, AgentTelemetry, Command, Envelope, Event, Observation
 
 
 class AgentNode(NodeBase):
@@ -80,7 +80,7 @@ class AgentNode(NodeBase):
                            if clock == "realtime" else LockstepSender(uplink))
             self._k_link = keys.telemetry(run_id, "link", f"{agent_id}-up")
         transport.subscribe(self._k_cmd, self._on_bytes)
-        transport.watch_liveliness(keys.all_alive(run_id, "coordinator"), self._on_coordinator)
+        transport.watch_liveliness(keys.all_alive(run_id, keys.COORDINATOR), self._on_coordinator)
         self._coordinator_seen = False
 
     # ----------------------------------------------------------------- transport callbacks
@@ -168,14 +168,11 @@ class AgentNode(NodeBase):
 
     def handle(self, key: str, payload: bytes) -> None:
         """Lockstep handling of one incoming command or emulated-link envelope."""
-        msg = self.decode(payload)
+        msg = self.accept(payload, (Command, Envelope), sender=keys.COORDINATOR)
         if msg is None or self.done:
             return
         if isinstance(msg, Envelope):
             return self._on_envelope(msg)
-        if not isinstance(msg, Command):
-            self.decode_errors += 1
-            return
         self._store(msg)
         if msg.start_step == self.state.step:
             self._advance(received=True)
@@ -183,7 +180,7 @@ class AgentNode(NodeBase):
     def _on_envelope(self, env: Envelope) -> None:
         """The coordinator's step ``s`` has passed; release what has arrived by our deadline."""
         if env.deliver_at.size:
-            cmd = self.decode(env.payload, Command)
+            cmd = self.accept(env.payload, Command, sender=keys.COORDINATOR)
             if cmd is not None:
                 for t_arr in env.deliver_at:
                     self.pending.append((float(t_arr), cmd.plan_id, cmd))
@@ -297,7 +294,7 @@ class AgentNode(NodeBase):
                 return
             if key.startswith("__"):
                 continue
-            cmd = self.decode(payload, Command)
+            cmd = self.accept(payload, Command, sender=keys.COORDINATOR)
             if cmd is not None:
                 self._store(cmd)
                 if self.coordinator_lost:
@@ -346,7 +343,7 @@ class AgentNode(NodeBase):
                 if key.startswith("__"):
                     self._lose_coordinator("its liveliness token disappeared")
                     continue
-                cmd = self.decode(payload, Command)
+                cmd = self.accept(payload, Command, sender=keys.COORDINATOR)
                 if cmd is None:
                     continue
                 self._store(cmd)
@@ -372,7 +369,8 @@ class AgentNode(NodeBase):
         return {"agent": self.sender, "steps": len(self.rec["u"]), "deadline_misses": self.deadline_misses,
                 "commands_missed": self.commands_missed, "plan_steps": self.plan_steps,
                 "fallback_steps": self.fallback_steps, "saturated_steps": self.saturated_steps,
-                "decode_errors": self.decode_errors, "round_trip_ms": percentiles(self.rtt_ms),
+                "decode_errors": self.decode_errors, "rejected": dict(self.rejected),
+                "round_trip_ms": percentiles(self.rtt_ms),
                 "coordinator_lost": self.coordinator_lost, "resumed_from": self.resumed_from, "events": self.events,
                 "links": {"up": self.uplink.counters()} if self.uplink is not None else {}}
 

@@ -28,7 +28,6 @@ from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
-
 from _machine import cpu_model  # benchmarks/ is on sys.path when a script runs
 
 from cmda.wire import codec

@@ -35,9 +35,9 @@ from pathlib import Path
 
 import numpy as np
 
+from cmda.dashboard import Dashboard
 from cmda.wire import codec, keys
 from cmda.wire import messages as msg
-from cmda.dashboard import Dashboard
 
 
 def _step_messages(run: str, agents: list[str], k: int, x: np.ndarray, K: np.ndarray, dt: float) -> list:

@@ -47,7 +47,6 @@ from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
-
 from _machine import cpu_model  # benchmarks/ is on sys.path when a script runs
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -148,7 +147,8 @@ def closed_loop(scenario: str, repeat: int, steps: int | None, log: Path) -> dic
     return {"scenario": scenario, "agents": [a.id for a in exp.agents], "steps": steps or exp.steps,
             "repeat": repeat, "mpc_horizon": exp.agents[0].mpc.horizon, "dt": exp.dt,
             "solver": "LinearTrackingMPC (OSQP)" if exp.agents[0].model.linear else "NonlinearTrackingMPC (IPOPT)",
-            "solve_ms": stats(solve), "command_cpu_ms": stats(cpu), "step_ms": stats(step_ms), "first_solve_ms": stats(first),
+            "solve_ms": stats(solve), "command_cpu_ms": stats(cpu), "step_ms": stats(step_ms),
+            "first_solve_ms": stats(first),
             "governor_ms": stats(gov), "failures": failures, "solves": n,
             "failure_rate": failures / n if n else None, "statuses": dict(statuses),
             "iterations": stats([float(i) for i in iters]), "casadi_nan_warnings": nan_warnings,

@@ -43,9 +43,9 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from cmda.transport.base import free_port
 from cmda.wire import codec, keys
 from cmda.wire import messages as msg
-from cmda.transport.base import free_port
 
 MODES = ("save", "serve", "spawn", "none")
 SOURCE_LABEL = "source (0 fresh, 1 plan, 2 fallback)"

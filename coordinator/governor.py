@@ -19,8 +19,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from cmda.models import Model
-from cmda.models import Box
+from cmda.models import Box, Model
 
 FEAS_TOL = 1e-6
 

@@ -17,17 +17,17 @@ from typing import Any
 
 import numpy as np
 
-from cmda.wire import codec, keys
-from cmda.wire.messages import Command, CoordinatorTelemetry, DesignInfo, Envelope, Event, Observation
 from cmda.node.base import NodeBase
 from cmda.records import percentiles, save_record
 from cmda.scenario.experiment import Experiment
 from cmda.transport.base import Transport
 from cmda.transport.inproc import InprocTransport
+from cmda.wire import codec, keys
+from cmda.wire.messages import Command, CoordinatorTelemetry, DesignInfo, Envelope, Event, Observation
 from coordinator.controller import AgentController
 from coordinator.design import AgentDesign, design_all
 
-ROLE = "coordinator"
+ROLE = keys.COORDINATOR
 
 
 class _Served:
@@ -104,20 +104,17 @@ class CoordinatorNode(NodeBase):
     def handle(self, key: str, payload: bytes) -> None:
         if key.startswith("__alive__/"):
             return self._liveliness(keys.last_chunk(key), payload == b"1")
-        msg = self.decode(payload)
-        if msg is None:
-            return
         aid = keys.last_chunk(key)
         s = self.served.get(aid)
-        if not isinstance(msg, (Observation, Envelope)) or s is None or msg.header.sender != aid:
-            self.decode_errors += 1
-            self.log("warn", f"dropped a {type(msg).__name__} on {key} from {msg.header.sender!r}: "
-                             "not an observation of an agent of this scenario")
+        if s is None:
+            return self.reject("unknown-agent", f"a message on {key}: not an agent of this scenario")
+        msg = self.accept(payload, (Observation, Envelope), sender=aid)
+        if msg is None:
             return
         if isinstance(msg, Envelope):
             if msg.deliver_at.size == 0:
                 return self._on_missing(aid, s, msg.header.step)
-            obs = self.decode(msg.payload, Observation)
+            obs = self.accept(msg.payload, Observation, sender=aid)
             if obs is not None:
                 self._on_observation(aid, s, obs, arrival=float(msg.deliver_at[0]))
             return
@@ -223,7 +220,8 @@ class CoordinatorNode(NodeBase):
         s.ok.append(r.ok)
         s.predicted.append(predicted)
         active = sum(1 for v in self.served.values() if v.joined and not (v.done or v.lost))
-        tel = CoordinatorTelemetry(self.header(step), aid, r.solve_ms, step_ms, r.ok, predicted, s.ctrl.failures, active)
+        tel = CoordinatorTelemetry(self.header(step), aid, r.solve_ms, step_ms, r.ok, predicted, s.ctrl.failures,
+                                   active)
         self.tr.publish(self._k_tel, codec.encode(tel))
 
     # ----------------------------------------------------------------- drivers
@@ -277,8 +275,9 @@ class CoordinatorNode(NodeBase):
         all_solve = [v for s in self.served.values() for v in s.solve_ms]
         all_step = [v for s in self.served.values() for v in s.step_ms]
         return {"agents": agents, "solve_ms": percentiles(all_solve), "step_ms": percentiles(all_step),
-                "decode_errors": self.decode_errors, "failed": self.failed, "events": self.events,
-                "links": {aid: {"down": l.counters()} for aid, l in self.downlinks.items()}}
+                "decode_errors": self.decode_errors, "rejected": dict(self.rejected), "failed": self.failed,
+                "events": self.events,
+                "links": {aid: {"down": link.counters()} for aid, link in self.downlinks.items()}}
 
     def save(self, directory: Path) -> None:
         save_record(directory / "coordinator", self.arrays(), self.counters())

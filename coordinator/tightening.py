@@ -1,5 +1,8 @@
 """Automatic constraint tightening for tube MPC on a linear nominal model.
 
+Size: one algorithm (the RPI support-function bound and the box tightening built on it) with
+its input checks; splitting it would scatter one derivation over several files.
+
 The nominal system is ``x+ = A x + B u``; the ancillary (tube) controller is
 ``u = u_nominal + K e`` with ``e = x - x_nominal``, so the error obeys
 

@@ -1,5 +1,8 @@
 """Pydantic v2 configuration models for the link emulator (the scenario ``links:`` section).
 
+Size: one small model per netem option (loss models, delay, reorder, rate, outages, schedule)
+and their cross-field rules: the whole ``links:`` schema reads best in one place.
+
 Every model is ``extra="forbid", frozen=True``.  Range errors are raised as
 ``ValueError("expected <what>, got <value>")`` so that pydantic reports them under the
 offending field's location (for example ``loss.bernoulli.p``).  Cross-field errors are

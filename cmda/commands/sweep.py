@@ -23,15 +23,14 @@ from cmda.harness.sweep import (
     OUTAGE_START_STEP,
     POLICIES,
     SweepFailed,
-    describe,
     build_grid,
     build_summary,
     csv_bytes,
+    describe,
     make_rows,
-    print_table,
     run_tasks,
-    write_plots,
 )
+from cmda.harness.sweep_plots import print_table, write_plots
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -40,7 +39,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario")
     p.add_argument("--loss", default=DEFAULT_LOSS, metavar="P,P,..",
                    help=f"Bernoulli loss rates on both links (default {DEFAULT_LOSS}; 'none': no loss sweep)")
-    p.add_argument("--seeds", default="20", metavar="K", help="seeds per grid point: scenario seed + 0..K-1 (default 20)")
+    p.add_argument("--seeds", default="20", metavar="K",
+                   help="seeds per grid point: scenario seed + 0..K-1 (default 20)")
     p.add_argument("--burst", metavar="L,L,..", help="mean burst lengths for the burstiness sweep (at --burst-loss)")
     p.add_argument("--burst-loss", default="0.2", metavar="P", help="loss rate of the burstiness sweep (default 0.2)")
     p.add_argument("--policy", default="buffer,hold,zero", metavar="NAME,..",
@@ -99,7 +99,8 @@ def parse_flags(args: argparse.Namespace) -> dict[str, Any]:
     for L in bursts:
         if L > 1 and burst_loss / (L * (1.0 - burst_loss)) > 1.0:
             raise CliError(f"--burst: expected rate / (L (1 - rate)) <= 1 for the Gilbert chain with rate "
-                           f"--burst-loss {burst_loss:g}, got {burst_loss / (L * (1.0 - burst_loss)):.3g} for L = {L:g}")
+                           f"--burst-loss {burst_loss:g}, got {burst_loss / (L * (1.0 - burst_loss)):.3g} "
+                           f"for L = {L:g}")
     outages = (_numbers(args.outage, "--outage", "outage lengths in steps (integers >= 0)", lambda v: v >= 0, int)
                if args.outage is not None else [])
     policies = _split(args.policy, "--policy")
@@ -113,7 +114,8 @@ def parse_flags(args: argparse.Namespace) -> dict[str, Any]:
     if not (losses or bursts or outages):
         raise CliError("--loss/--burst/--outage: expected at least one sweep, got none")
     return {"losses": losses, "bursts": bursts, "burst_loss": burst_loss, "outages": outages, "policies": policies,
-            "seeds": seeds, "jobs": jobs, "steps": steps, "modes": ["adaptive", "baseline"] if args.compare else ["adaptive"]}
+            "seeds": seeds, "jobs": jobs, "steps": steps,
+            "modes": ["adaptive", "baseline"] if args.compare else ["adaptive"]}
 
 
 def _load_data(path: str) -> tuple[dict[str, Any], Any]:
@@ -165,7 +167,8 @@ def run(args: argparse.Namespace) -> int:
         agent_ids = [a.id for a in exp.agents]
         rows = make_rows(grid, results, agent_ids)
         atomic_write_bytes(work / "sweep.csv", csv_bytes(rows, agent_ids))
-        summary = build_summary(exp, str(args.scenario), flags, rows, n_tasks=len(tasks), wall_s=time.perf_counter() - t0)
+        summary = build_summary(exp, str(args.scenario), flags, rows, n_tasks=len(tasks),
+                                wall_s=time.perf_counter() - t0)
         atomic_write_bytes(work / "summary.json", json.dumps(summary, indent=2).encode())
         write_plots(work, exp.name, summary)
     except BaseException:

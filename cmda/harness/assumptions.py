@@ -69,7 +69,8 @@ def agent_rows(exp: Experiment, spec: AgentSpec, design: AgentDesign | None = No
     rows.append(Row(aid, "(c) g h bounded (w_max)", True, f"||g W phi|| <= delta_g ||W||_F delta_phi = {w_max:.4g}"))
     rows.append(Row(aid, "(d) delta_g, delta_phi", True, f"delta_g = {d.delta_g:.4g}, delta_phi = {d.delta_phi:.4g}"))
     need = 2 * wb * d.delta_phi
-    rows.append(Row(aid, "(e) u_max > 2 ||W||_F delta_phi", half > need, f"u_max = {half:.4g}, 2 ||W||_F delta_phi = {need:.4g}"))
+    rows.append(Row(aid, "(e) u_max > 2 ||W||_F delta_phi", half > need,
+                    f"u_max = {half:.4g}, 2 ||W||_F delta_phi = {need:.4g}"))
     true_norm = float(np.linalg.norm(spec.W))
     rows.append(Row(aid, "w_bound >= ||W||_F (plant truth)", wb >= true_norm - 1e-12,
                     f"w_bound = {wb:.4g}, ||W||_F = {true_norm:.4g}"))

@@ -21,7 +21,8 @@ def _save(fig, path: Path) -> None:
     tmp.replace(path)
 
 
-def write_figures(out: Path, exp: Experiment, traj: dict[str, np.ndarray], *, baseline: dict[str, np.ndarray] | None = None) -> list[Path]:
+def write_figures(out: Path, exp: Experiment, traj: dict[str, np.ndarray], *,
+                  baseline: dict[str, np.ndarray] | None = None) -> list[Path]:
     paths = []
     for a in exp.agents:
         if f"{a.id}/x" not in traj:

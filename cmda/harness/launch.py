@@ -137,9 +137,9 @@ class Launch:
 
     def _watch_progress(self, endpoint: str, on_step):
         """Observe the agents' telemetry to report progress (an observer like the dashboard)."""
+        from cmda.transport.zenoh import ZenohTransport
         from cmda.wire import codec, keys
         from cmda.wire.messages import AgentTelemetry
-        from cmda.transport.zenoh import ZenohTransport
 
         try:
             tr = ZenohTransport("launcher", listen=[], connect=[endpoint], config_file=self.zenoh_config)

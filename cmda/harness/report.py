@@ -83,7 +83,8 @@ def agent_metrics(exp: Experiment, aid: str, traj: dict[str, np.ndarray], counte
 
 
 def build_metrics(exp: Experiment, mode: str, transport: str, clock: str, traj: dict[str, np.ndarray],
-                  c_meta: dict[str, Any], agents: dict[str, tuple], extra: dict[str, Any] | None = None) -> dict[str, Any]:
+                  c_meta: dict[str, Any], agents: dict[str, tuple],
+                  extra: dict[str, Any] | None = None) -> dict[str, Any]:
     steps = max((agents[a][0]["u"].shape[0] for a in agents), default=0)
     met: dict[str, Any] = {
         "scenario": exp.name, "mode": mode, "transport": transport, "clock": clock, "steps": steps, "dt": exp.dt,

@@ -1,4 +1,4 @@
-"""Shared node plumbing: message headers, decode-and-count, the inbox."""
+"""Shared node plumbing: message headers, accept-or-drop-and-count, the inbox."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import queue
 import time
 from typing import Any
 
-from cmda.wire import codec
+from cmda.wire import validate
 from cmda.wire.messages import PROTOCOL_VERSION, Header
 
 
@@ -16,7 +16,8 @@ class NodeBase:
     def __init__(self, run_id: str, sender: str):
         self.run_id, self.sender = run_id, sender
         self.seq = 0
-        self.decode_errors = 0
+        self.decode_errors = 0  # every dropped message
+        self.rejected: dict[str, int] = {}  # dropped messages per reason
         self.events: list[dict[str, Any]] = []
         self.inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
 
@@ -24,14 +25,20 @@ class NodeBase:
         self.seq += 1
         return Header(PROTOCOL_VERSION, self.run_id, self.sender, self.seq, int(step), time.time())
 
-    def decode(self, payload: bytes, expect: type | None = None) -> Any | None:
+    def accept(self, payload: bytes, expect: type | tuple[type, ...], *, sender: str | None = None) -> Any | None:
+        """The decoded, checked message (:func:`cmda.wire.validate.accept`), or None: dropped and counted."""
         try:
-            return codec.decode(payload, expect)
-        except codec.DecodeError as exc:
-            self.decode_errors += 1
-            if self.decode_errors <= 5:
-                self.log("warn", f"dropped an undecodable message ({exc})")
+            return validate.accept(payload, expect=expect, run_id=self.run_id, sender=sender)
+        except validate.DecodeError as exc:
+            self.reject(validate.reason(exc), str(exc))
             return None
+
+    def reject(self, reason: str, detail: str) -> None:
+        """Count a dropped message under ``reason``; the first few of each reason are logged."""
+        self.decode_errors += 1
+        n = self.rejected[reason] = self.rejected.get(reason, 0) + 1
+        if n <= 5:
+            self.log("warn", f"dropped a message ({reason}: {detail})")
 
     def log(self, level: str, text: str) -> None:
         self.events.append({"time": time.time(), "level": level, "text": text})

@@ -39,7 +39,8 @@ def _loc(loc: tuple[Any, ...], data: Any = None) -> str:
         elif isinstance(part, str) and isinstance(node, dict) and part in node:
             out += ("." if out else "") + part
             node = node[part]
-        elif isinstance(part, str) and isinstance(node, dict) and part in [v for v in node.values() if isinstance(v, str)]:
+        elif isinstance(part, str) and isinstance(node, dict) and part in [v for v in node.values()
+                                                                           if isinstance(v, str)]:
             continue  # a discriminated-union tag (the value of kind/mode/model), not a key
         elif data is None and isinstance(part, str):
             out += ("." if out else "") + part

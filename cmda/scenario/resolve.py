@@ -99,7 +99,8 @@ def _rect(value: Any, path: str, source: str) -> np.ndarray:
     try:
         a = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
-        raise ScenarioError(source, path, "expected a rectangular matrix (rows of equal length), got ragged rows") from None
+        raise ScenarioError(source, path,
+                            "expected a rectangular matrix (rows of equal length), got ragged rows") from None
     if not np.all(np.isfinite(a)):
         raise ScenarioError(source, path, "expected finite numbers, got inf/nan")
     return a
@@ -163,8 +164,8 @@ def _tightening(cfg: ScenarioCfg, model: M.Model, Q_mpc: np.ndarray, R_mpc: np.n
     t = cfg.tightening
     if isinstance(t, TighteningAutoCfg):
         if not model.linear:
-            raise ScenarioError(source, "tightening.mode",
-                                "expected 'given' or 'none' for a nonlinear model ('auto' needs a linear model), got 'auto'")
+            raise ScenarioError(source, "tightening.mode", "expected 'given' or 'none' for a nonlinear model "
+                                "('auto' needs a linear model), got 'auto'")
         d, m = model.d, model.m
         Qt = _frozen(as_matrix(t.Q, d, d, "tightening.Q", source)) if t.Q is not None else None
         Rt = _frozen(as_matrix(t.R, m, m, "tightening.R", source)) if t.R is not None else None
@@ -211,7 +212,8 @@ def resolve(cfg: ScenarioCfg, source: str, links: Any = None) -> Experiment:
             raise ScenarioError(source, "adaptation.Gamma",
                                 f"expected symmetric positive definite with lambda_max < 2, got lambda_max = {lam:g}")
         if Gamma is not None and Gamma.shape != g.shape:
-            raise ScenarioError(source, "adaptation.Gamma", f"expected one input dimension for all agents, got {g.shape}")
+            raise ScenarioError(source, "adaptation.Gamma",
+                                f"expected one input dimension for all agents, got {g.shape}")
         Gamma = g
         d, m = model.d, model.m
         Q_mpc = _psd(cfg.mpc.Q, d, "mpc.Q", source, strict=False)
@@ -221,7 +223,8 @@ def resolve(cfg: ScenarioCfg, source: str, links: Any = None) -> Experiment:
         if cfg.mpc.Qf != "lqr":
             Qf = _psd(cfg.mpc.Qf, d, "mpc.Qf", source, strict=True)
         elif not model.linear:
-            raise ScenarioError(source, "mpc.Qf", "expected a matrix for a nonlinear model ('lqr' needs A, B), got 'lqr'")
+            raise ScenarioError(source, "mpc.Qf",
+                                "expected a matrix for a nonlinear model ('lqr' needs A, B), got 'lqr'")
         else:
             Qf = None
         tightening = _tightening(cfg, model, Q_mpc, R_mpc, source)

@@ -57,7 +57,8 @@ class WingrockFeaturesCfg(_Strict):
     kind: Literal["wingrock"]
     threshold: float | Literal["auto"] = "auto"
     threshold_fraction: float = Field(0.1, gt=0)
-    input_scale: float = Field(1.0, gt=0, description="state units -> feature units, e.g. pi/180 for degrees -> radians")
+    input_scale: float = Field(1.0, gt=0,
+                               description="state units -> feature units, e.g. pi/180 for degrees -> radians")
     output_scale: float = Field(1.0, gt=0)
 
 
@@ -91,7 +92,8 @@ class GovernorCfg(_Strict):
     horizon: int = Field(ge=1)
     Q: MatrixLike = 1.0
     R: MatrixLike = 1.0
-    max_horizon: int | None = Field(None, ge=1, description="longest horizon tried when reporting the shortest feasible one")
+    max_horizon: int | None = Field(None, ge=1,
+                                    description="longest horizon tried when reporting the shortest feasible one")
 
 
 class TighteningGivenCfg(_Strict):
@@ -150,6 +152,9 @@ class AgentCfg(_Strict):
     def _id(cls, v: str) -> str:
         if not re.fullmatch(r"[A-Za-z0-9_\-]{1,64}", v):
             raise ValueError(f"expected 1-64 characters of [A-Za-z0-9_-], got {v!r}")
+        if v == "coordinator":  # the coordinator's node id: its keys (tel/event/coordinator, ...) would collide
+            raise ValueError("expected an id other than 'coordinator' (reserved for the coordinator), "
+                             "got 'coordinator'")
         return v
 
     @field_validator("w_bound")
@@ -165,7 +170,8 @@ class RuntimeCfg(_Strict):
     fallback: Literal["zero", "hold", "adaptive-only"] = "hold"
     plan_buffer: bool = True
     observation_policy: Literal["predict", "hold"] = "predict"
-    coordinator_timeout: float = Field(10.0, gt=0, description="seconds an agent waits in lockstep before it declares its coordinator lost")
+    coordinator_timeout: float = Field(
+        10.0, gt=0, description="seconds an agent waits in lockstep before it declares its coordinator lost")
 
 
 class ScenarioCfg(_Strict):

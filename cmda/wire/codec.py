@@ -1,6 +1,6 @@
 """Binary codec for :mod:`cmda.messages` (docs/protocol.md gives the byte layout).
 
-Layout: ``b"CM"`` magic, ``u8`` message type, then the fields in declaration order,
+Layout: ``b"CM"`` magic, ``u8`` message type (the class's ``TYPE_ID``), then the fields in declaration order,
 little-endian: ``int`` -> i64, ``float`` -> f64, ``bool`` -> u8, ``str`` -> u16 length + UTF-8,
 ``ndarray`` -> u8 ndim, ndim x u32 dims, f64 data, ``bytes`` -> u32 length + raw bytes, and the
 nested ``Header`` inline.
@@ -24,8 +24,10 @@ import numpy as np
 from cmda.wire import messages as msg
 
 MAGIC = b"CM"
-_TYPE_ID = {cls: i + 1 for i, cls in enumerate(msg.MESSAGE_TYPES)}
+_TYPE_ID = {cls: cls.TYPE_ID for cls in msg.MESSAGE_TYPES}
 _BY_ID = {i: cls for cls, i in _TYPE_ID.items()}
+if len(_BY_ID) != len(_TYPE_ID):  # pragma: no cover - guarded by the unit tests
+    raise TypeError("cmda.wire.messages: two message types share a TYPE_ID")
 _I64, _F64, _U8, _U16, _U32 = (struct.Struct(f) for f in ("<q", "<d", "<B", "<H", "<I"))
 
 
@@ -133,7 +135,7 @@ def decode(data: bytes, expect: type | None = None) -> object:
         raise DecodeError("bad magic: expected b'CM'")
     cls = _BY_ID.get(buf[2])
     if cls is None:
-        raise DecodeError(f"message type: expected 1..{len(_BY_ID)}, got {buf[2]}")
+        raise DecodeError(f"message type: expected one of {sorted(_BY_ID)}, got {buf[2]}")
     if expect is not None and cls is not expect:
         raise DecodeError(f"message type: expected {expect.__name__}, got {cls.__name__}")
     try:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import re
 
 ROOT = "cmda"
+COORDINATOR = "coordinator"  # the coordinator's node id and role (an agent may not take this id)
 _CHUNK = re.compile(r"[A-Za-z0-9_\-]{1,64}")
 
 

@@ -1,13 +1,18 @@
 """Wire messages: one frozen dataclass per message (docs/protocol.md).
 
 Every message starts with a :class:`Header` (protocol version, run id, sender, sequence
-number, step, send time). Arrays are float64. Encoding lives in :mod:`cmda.codec`, key
-expressions in :mod:`cmda.keys`.
+number, step, send time). Arrays are float64. Encoding lives in :mod:`cmda.wire.codec`, key
+expressions in :mod:`cmda.wire.keys`, checks of decoded messages in :mod:`cmda.wire.validate`.
+
+Each message has an explicit ``TYPE_ID``, its tag on the wire; the field order of each class is
+its byte layout. Both are part of the protocol: changing either needs a new
+``PROTOCOL_VERSION`` (``tests/unit/cmda/wire/test_codec.py`` pins the bytes of every type).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -28,6 +33,7 @@ class Header:
 class Observation:
     """Agent -> coordinator at step ``t``: ``x_t``, ``u^a_t`` and what it applied at ``t-1``."""
 
+    TYPE_ID: ClassVar[int] = 1
     header: Header
     x: np.ndarray            # (d,)
     u_a: np.ndarray          # (m,)  adaptive component K_t phi(x_t)
@@ -42,6 +48,7 @@ class Observation:
 class Command:
     """Coordinator -> agent: the whole planned sequence from ``start_step``."""
 
+    TYPE_ID: ClassVar[int] = 2
     header: Header
     plan_id: int
     start_step: int
@@ -56,6 +63,7 @@ class Command:
 
 @dataclass(frozen=True)
 class AgentTelemetry:
+    TYPE_ID: ClassVar[int] = 3
     header: Header
     t: float
     x: np.ndarray
@@ -77,6 +85,7 @@ class AgentTelemetry:
 class AgentInfo:
     """Static description an agent publishes when it joins (for the dashboard)."""
 
+    TYPE_ID: ClassVar[int] = 4
     header: Header
     x_lo: np.ndarray
     x_hi: np.ndarray
@@ -91,6 +100,7 @@ class AgentInfo:
 class DesignInfo:
     """What the coordinator designed for an agent (tightened sets, reference)."""
 
+    TYPE_ID: ClassVar[int] = 5
     header: Header
     agent: str
     x_r_lo: np.ndarray
@@ -103,6 +113,7 @@ class DesignInfo:
 
 @dataclass(frozen=True)
 class CoordinatorTelemetry:
+    TYPE_ID: ClassVar[int] = 6
     header: Header
     agent: str
     solve_ms: float
@@ -115,6 +126,7 @@ class CoordinatorTelemetry:
 
 @dataclass(frozen=True)
 class LinkTelemetry:
+    TYPE_ID: ClassVar[int] = 7
     header: Header
     link: str               # e.g. "a1/up"
     sent: int
@@ -128,6 +140,7 @@ class LinkTelemetry:
 
 @dataclass(frozen=True)
 class Event:
+    TYPE_ID: ClassVar[int] = 8
     header: Header
     level: str              # info | warn | error
     text: str
@@ -145,6 +158,7 @@ class Envelope:
     fact that the sender's step has passed. ``header.step`` is the inner message's step.
     """
 
+    TYPE_ID: ClassVar[int] = 9
     header: Header
     link: str
     deliver_at: np.ndarray   # (k,) virtual arrival times [s] of the surviving copies

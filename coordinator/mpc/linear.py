@@ -41,7 +41,8 @@ class LinearTrackingMPC(_Base):
         H = 0.5 * (H + H.T)
         self._solver = osqp.OSQP()
         lo, hi = np.tile(U.lo, N), np.tile(U.hi, N)
-        self._solver.setup(sp.triu(sp.csc_matrix(H), format="csc"), np.zeros(N * m), sp.eye(N * m, format="csc"), lo, hi,
+        self._solver.setup(sp.triu(sp.csc_matrix(H), format="csc"), np.zeros(N * m), sp.eye(N * m, format="csc"),
+                           lo, hi,
                            verbose=False, eps_abs=eps, eps_rel=eps, max_iter=max_iter, polishing=False,
                            warm_starting=True)
 

@@ -24,8 +24,8 @@ from typing import Any
 
 import numpy as np
 import pytest
-
 from _runtime_helpers import SCENARIO, STEPS, Proc, TelemetryWatch, load_npz, run_cli
+
 from cmda.transport.base import free_port
 
 

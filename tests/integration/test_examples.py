@@ -29,7 +29,8 @@ def _run(exp, tmp: Path, adapt: bool, steps: int | None = None):
     save_nodes(run, nodes)
     c_arr, c_meta, agents = report.load_nodes(nodes, exp)
     traj = report.merge(exp, c_arr, agents)
-    return traj, report.build_metrics(exp, "adaptive" if adapt else "baseline", "inproc", "lockstep", traj, c_meta, agents)
+    mode = "adaptive" if adapt else "baseline"
+    return traj, report.build_metrics(exp, mode, "inproc", "lockstep", traj, c_meta, agents)
 
 
 def _check_constraints(exp, traj):

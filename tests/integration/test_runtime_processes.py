@@ -18,11 +18,6 @@ from pathlib import Path
 import numpy as np
 import psutil
 import pytest
-
-from cmda.wire import codec, keys
-from cmda.wire import messages as msg
-from cmda.transport.base import free_port
-
 from _runtime_helpers import (
     ROOT,
     SCENARIO,
@@ -37,6 +32,10 @@ from _runtime_helpers import (
     traj_from_records,
     wait_for,
 )
+
+from cmda.transport.base import free_port
+from cmda.wire import codec, keys
+from cmda.wire import messages as msg
 
 AGENTS = ("a1", "a2")
 TOL = 1e-9

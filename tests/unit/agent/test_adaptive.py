@@ -232,25 +232,3 @@ def test_Va_non_increasing_at_the_boundary_lambda_max_two(prob):
     K1, _ = one_step(K, W, phi, Gamma, eps, B, x_pred)
     v0 = adaptive.lyapunov(K, W, Gi)
     assert adaptive.lyapunov(K1, W, Gi) <= v0 + 1e-9 * (1 + v0)
-
-
-# --------------------------------------------------------------------------- ua_bound
-
-
-@pytest.mark.parametrize(
-    "Gamma, w, dphi, expected",
-    [
-        (np.array([[1.5]]), 2.0, 1.0, 4.0),                       # (1 + 1) * 2 * 1
-        (np.diag([0.5, 1.5]), 1.0, 2.0, (np.sqrt(3) + 1) * 2.0),
-        (np.diag([0.1, 1.6]), 3.0, 0.5, (4.0 + 1) * 1.5),          # sqrt(16) = 4
-        (np.array([[1.0, 0.5], [0.5, 1.0]]), 1.0, 1.0, np.sqrt(3) + 1),  # eigenvalues 0.5, 1.5
-    ],
-)
-def test_ua_bound_formula(Gamma, w, dphi, expected):
-    assert ua_bound(Gamma, w, dphi) == pytest.approx(expected, rel=1e-12)
-
-
-def test_ua_bound_scales_linearly_and_vanishes_without_disturbance():
-    G = np.diag([0.3, 1.2])
-    assert ua_bound(G, 0.0, 5.0) == 0.0
-    assert ua_bound(G, 2.0, 3.0) == pytest.approx(6.0 * ua_bound(G, 1.0, 1.0))

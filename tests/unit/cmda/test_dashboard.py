@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
-from cmda.wire import codec, keys
-from cmda.wire import messages as msg
 from cmda.dashboard import Dashboard, build_blueprint, real_rerun_binary, run_dashboard
 from cmda.transport.inproc import InprocBus, InprocTransport
+from cmda.wire import codec, keys
+from cmda.wire import messages as msg
 
 _FIX = Path(__file__).resolve().parents[2] / "integration" / "_telemetry_fixture.py"
 _spec = importlib.util.spec_from_file_location("_telemetry_fixture", _FIX)

@@ -154,7 +154,7 @@ def test_sin_t_features():
 
 @pytest.fixture
 def plugins(monkeypatch):
-    monkeypatch.syspath_prepend(str(HERE))
+    monkeypatch.syspath_prepend(str(HERE.parents[1] / "_fixtures"))
 
 
 def test_plugin_discrete_model(plugins):

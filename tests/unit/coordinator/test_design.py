@@ -13,6 +13,7 @@ from cmda import models as M
 from cmda.models import Box
 from cmda.scenario.load import parse_experiment
 from coordinator import design as D
+from coordinator.design import ua_bound
 
 WINGROCK = {
     "dt": 0.05, "steps": 10,
@@ -178,3 +179,25 @@ def test_design_does_not_depend_on_W():
         assert getattr(d1, name) == getattr(d2, name)
     np.testing.assert_array_equal(d1.U_prime.lo, d2.U_prime.lo)
     np.testing.assert_array_equal(d1.Qf, d2.Qf)
+
+
+# --------------------------------------------------------------------------- ua_bound
+
+
+@pytest.mark.parametrize(
+    "Gamma, w, dphi, expected",
+    [
+        (np.array([[1.5]]), 2.0, 1.0, 4.0),                       # (1 + 1) * 2 * 1
+        (np.diag([0.5, 1.5]), 1.0, 2.0, (np.sqrt(3) + 1) * 2.0),
+        (np.diag([0.1, 1.6]), 3.0, 0.5, (4.0 + 1) * 1.5),          # sqrt(16) = 4
+        (np.array([[1.0, 0.5], [0.5, 1.0]]), 1.0, 1.0, np.sqrt(3) + 1),  # eigenvalues 0.5, 1.5
+    ],
+)
+def test_ua_bound_formula(Gamma, w, dphi, expected):
+    assert ua_bound(Gamma, w, dphi) == pytest.approx(expected, rel=1e-12)
+
+
+def test_ua_bound_scales_linearly_and_vanishes_without_disturbance():
+    G = np.diag([0.3, 1.2])
+    assert ua_bound(G, 0.0, 5.0) == 0.0
+    assert ua_bound(G, 2.0, 3.0) == pytest.approx(6.0 * ua_bound(G, 1.0, 1.0))

@@ -34,7 +34,8 @@ N_GOV, N_MPC = 100, 20
 def wr():
     model = M.linear_model(A_WR, B_WR, 0.05)
     ref = G.solve_governor(model, np.array([-10.0, 6.0]), np.zeros(2), np.zeros(1), N_GOV, Q_WR, R_WR,
-                           Box(np.array([-30.0, -15.0]), np.array([30.0, 15.0])), Box(np.array([-50.0]), np.array([50.0])))
+                           Box(np.array([-30.0, -15.0]), np.array([30.0, 15.0])),
+                           Box(np.array([-50.0]), np.array([50.0])))
     P = scipy.linalg.solve_discrete_are(A_WR, B_WR, Q_WR, R_WR)
     return model, ref, P
 

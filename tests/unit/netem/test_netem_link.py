@@ -228,7 +228,8 @@ def test_duplication_leaves_loss_trace_unchanged():
     assert c["duplicated"] == pytest.approx(0.3 * 5000, rel=0.08)
     assert c["realised_loss_rate"] == off.counters()["realised_loss_rate"]
     # netem count rule: a lost original that was duplicated still gets one copy through
-    lost_dup = [r.seq for r in on.trace if r.duplicate and r.seq in {o.seq for o in originals(on) if o.fate == "dropped"}]
+    dropped = {o.seq for o in originals(on) if o.fate == "dropped"}
+    lost_dup = [r.seq for r in on.trace if r.duplicate and r.seq in dropped]
     assert lost_dup and all(
         any(r.duplicate and r.fate == "delivered" for r in on.trace if r.seq == s) for s in lost_dup
     )

@@ -7,11 +7,11 @@ import pytest
 from scipy import stats
 
 from netem import (
+    BernoulliModel,
     BurstLoss,
     FourStateModel,
     GilbertElliottModel,
     MarkovModel,
-    BernoulliModel,
     make_loss_model,
 )
 

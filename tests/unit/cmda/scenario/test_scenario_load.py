@@ -20,7 +20,7 @@ from cmda.scenario.errors import ScenarioError
 from cmda.scenario.load import load_experiment, parse_experiment
 
 HERE = Path(__file__).parent
-DATA = HERE.parents[1] / "data" / "scenarios"
+DATA = HERE.parents[2] / "data" / "scenarios"
 VALID = sorted(DATA.glob("valid-*.yaml"))
 INVALID = sorted(DATA.glob("invalid-*.yaml"))
 
@@ -109,7 +109,7 @@ def test_valid_plugin_scenario_builds_plugin_model_and_features():
 
 
 def test_repository_scenarios_load():
-    root = HERE.parents[2] / "scenarios"
+    root = HERE.parents[3] / "scenarios"
     for name in ("wingrock.yaml", "cstr.yaml"):
         if (root / name).exists():
             assert load_experiment(root / name).agents

@@ -18,7 +18,7 @@ from cmda.scenario.load import parse_experiment
 from netem.config import LinkConfig
 from netem.link import Link
 
-ROOT = Path(__file__).resolve().parents[3]
+ROOT = Path(__file__).resolve().parents[4]
 LOSSY = ROOT / "scenarios" / "wingrock_lossy.yaml"
 PLAIN = ROOT / "scenarios" / "wingrock.yaml"
 

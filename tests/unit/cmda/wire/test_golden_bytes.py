@@ -1,0 +1,99 @@
+"""Golden bytes: the encoding of one fixed instance of every message type is pinned.
+
+The type tag (``TYPE_ID``) and the field order are the protocol: a change here is a protocol
+change and needs a new ``PROTOCOL_VERSION`` (and these bytes regenerated on purpose).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cmda.wire import codec
+from cmda.wire import messages as m
+
+HEADER = m.Header(1, "r1", "a1", 7, 3, 1.5)
+
+BUILD = {
+    "Observation": lambda h: m.Observation(h, np.array([1.0, -2.0]), np.array([0.5]), 4, 1, np.array([0.25]), 1, False),
+    "Command": lambda h: m.Command(h, 3, 3, np.array([[1.0], [2.0]]), np.array([[0.0, 1.0], [1.0, 0.0], [0.5, 0.5]]),
+                                   np.array([0.0, 0.0]), np.array([0.0]), True, 1.25, False),
+    "AgentTelemetry": lambda h: m.AgentTelemetry(h, 0.15, np.array([1.0, 2.0]), np.array([0.0, 0.0]), np.array([0.0]),
+                                                 np.array([1.0]), np.array([0.5]), np.array([1.5]),
+                                                 np.array([[0.1, 0.2]]), 0.3, 0.4, 0, False, 2, 1.75),
+    "AgentInfo": lambda h: m.AgentInfo(h, np.array([-1.0]), np.array([1.0]), np.array([-2.0]), np.array([2.0]),
+                                       np.array([[0.5]]), 0.05, 300),
+    "DesignInfo": lambda h: m.DesignInfo(h, "a1", np.array([-1.0]), np.array([1.0]), np.array([-2.0]), np.array([2.0]),
+                                         np.array([[1.0], [0.0]]), np.array([[0.5]])),
+    "CoordinatorTelemetry": lambda h: m.CoordinatorTelemetry(h, "a1", 0.5, 0.75, True, False, 0, 2),
+    "LinkTelemetry": lambda h: m.LinkTelemetry(h, "a1/up", 10, 9, 1, 0, 0, 0.1, 12.5),
+    "Event": lambda h: m.Event(h, "warn", "hello"),
+    "Envelope": lambda h: m.Envelope(h, "a1/up", np.array([0.15]), b"\x01\x02"),
+}
+
+GOLDEN = {
+    "Observation": (
+        "434d010100000000000000020072310200613107000000000000000300000000000000000000000000f83f0102000000"
+        "000000000000f03f00000000000000c00101000000000000000000e03f04000000000000000100000000000000010100"
+        "0000000000000000d03f010000000000000000"
+    ),
+    "Command": (
+        "434d020100000000000000020072310200613107000000000000000300000000000000000000000000f83f0300000000"
+        "0000000300000000000000020200000001000000000000000000f03f0000000000000040020300000002000000000000"
+        "0000000000000000000000f03f000000000000f03f0000000000000000000000000000e03f000000000000e03f010200"
+        "0000000000000000000000000000000000000101000000000000000000000001000000000000f43f00"
+    ),
+    "AgentTelemetry": (
+        "434d030100000000000000020072310200613107000000000000000300000000000000000000000000f83f3333333333"
+        "33c33f0102000000000000000000f03f0000000000000040010200000000000000000000000000000000000000010100"
+        "000000000000000000000101000000000000000000f03f0101000000000000000000e03f0101000000000000000000f8"
+        "3f0201000000020000009a9999999999b93f9a9999999999c93f333333333333d33f9a9999999999d93f000000000000"
+        "0000000200000000000000000000000000fc3f"
+    ),
+    "AgentInfo": (
+        "434d040100000000000000020072310200613107000000000000000300000000000000000000000000f83f0101000000"
+        "000000000000f0bf0101000000000000000000f03f010100000000000000000000c00101000000000000000000004002"
+        "0100000001000000000000000000e03f9a9999999999a93f2c01000000000000"
+    ),
+    "DesignInfo": (
+        "434d050100000000000000020072310200613107000000000000000300000000000000000000000000f83f0200613101"
+        "01000000000000000000f0bf0101000000000000000000f03f010100000000000000000000c001010000000000000000"
+        "000040020200000001000000000000000000f03f0000000000000000020100000001000000000000000000e03f"
+    ),
+    "CoordinatorTelemetry": (
+        "434d060100000000000000020072310200613107000000000000000300000000000000000000000000f83f0200613100"
+        "0000000000e03f000000000000e83f010000000000000000000200000000000000"
+    ),
+    "LinkTelemetry": (
+        "434d070100000000000000020072310200613107000000000000000300000000000000000000000000f83f050061312f"
+        "75700a0000000000000009000000000000000100000000000000000000000000000000000000000000009a9999999999"
+        "b93f0000000000002940"
+    ),
+    "Event": (
+        "434d080100000000000000020072310200613107000000000000000300000000000000000000000000f83f0400776172"
+        "6e050068656c6c6f"
+    ),
+    "Envelope": (
+        "434d090100000000000000020072310200613107000000000000000300000000000000000000000000f83f050061312f"
+        "75700101000000333333333333c33f020000000102"
+    ),
+}
+
+
+def test_every_message_type_is_pinned():
+    assert sorted(BUILD) == sorted(GOLDEN) == sorted(t.__name__ for t in m.MESSAGE_TYPES)
+    assert sorted(t.TYPE_ID for t in m.MESSAGE_TYPES) == list(range(1, len(m.MESSAGE_TYPES) + 1))
+
+
+@pytest.mark.parametrize("name", sorted(GOLDEN))
+def test_golden_bytes(name):
+    message = BUILD[name](HEADER)
+    data = codec.encode(message)
+    assert data.hex() == GOLDEN[name]
+    assert data[2] == type(message).TYPE_ID
+    back = codec.decode(bytes.fromhex(GOLDEN[name]))
+    assert type(back) is type(message) and back.header == HEADER
+    for f in back.__dataclass_fields__:
+        a, b = getattr(back, f), getattr(message, f)
+        assert np.array_equal(a, b) if isinstance(a, np.ndarray) else a == b, f
+
