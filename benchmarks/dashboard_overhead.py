@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cmda.dashboard import Dashboard
+from cmda.dashboard.app import Dashboard
 from cmda.wire import codec, keys
 from cmda.wire import messages as msg
 

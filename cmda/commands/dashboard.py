@@ -32,7 +32,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cmda.dashboard import Dashboard, run_dashboard
+    from cmda.dashboard.app import Dashboard, run_dashboard
 
     stop = threading.Event()
 

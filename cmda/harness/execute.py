@@ -52,7 +52,7 @@ def execute(exp: Experiment, scenario_path: Path, work: Path, *, mode: str, tran
         observer = None
         dash = None
         if viewer != "none":
-            from cmda.dashboard import Dashboard
+            from cmda.dashboard.app import Dashboard
 
             work.mkdir(parents=True, exist_ok=True)
             dash = Dashboard(run_id, mode=viewer, rrd_path=str(work / "run.rrd"))

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cmda.dashboard import Dashboard
+from cmda.dashboard.app import Dashboard
 from cmda.harness.inproc import run_inproc
 from cmda.scenario.load import load_experiment
 from cmda.transport.base import free_port

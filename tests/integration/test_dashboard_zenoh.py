@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 from rerun.chunk import RrdReader
 
-from cmda.dashboard import real_rerun_binary
+from cmda.dashboard.sinks import real_rerun_binary
 from cmda.transport.base import free_port
 
 pytestmark = pytest.mark.integration

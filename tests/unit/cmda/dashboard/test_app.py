@@ -1,4 +1,4 @@
-"""cmda.dashboard: synthetic telemetry -> one .rrd that the real rerun binary verifies."""
+"""cmda.dashboard.app: synthetic telemetry -> one .rrd that the real rerun binary verifies."""
 
 from __future__ import annotations
 
@@ -12,12 +12,13 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
-from cmda.dashboard import Dashboard, build_blueprint, real_rerun_binary, run_dashboard
+from cmda.dashboard.app import Dashboard, run_dashboard
+from cmda.dashboard.sinks import NullRecording, RerunRecording, real_rerun_binary
 from cmda.transport.inproc import InprocBus, InprocTransport
 from cmda.wire import codec, keys
 from cmda.wire import messages as msg
 
-_FIX = Path(__file__).resolve().parents[2] / "integration" / "_telemetry_fixture.py"
+_FIX = Path(__file__).resolve().parents[3] / "integration" / "_telemetry_fixture.py"
 _spec = importlib.util.spec_from_file_location("_telemetry_fixture", _FIX)
 fixture = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(fixture)  # type: ignore[union-attr]
@@ -219,11 +220,6 @@ def test_bad_mode_is_rejected() -> None:
         Dashboard("r", mode="bogus", rrd_path=None)
 
 
-def test_build_blueprint_with_and_without_agents() -> None:
-    assert build_blueprint([]) is not None
-    assert build_blueprint(["a2", "a1", "a1"]) is not None
-
-
 @pytest.mark.timeout(60)
 def test_run_dashboard_over_the_inproc_transport(tmp_path: Path) -> None:
     bus = InprocBus()
@@ -255,3 +251,34 @@ def test_run_dashboard_over_the_inproc_transport(tmp_path: Path) -> None:
     assert d.received == len(stream) + 1 and d.dropped == 1 and d.overflow == 0
     assert _verify(path).returncode == 0
     assert sorted(_temporal_steps(path)["/agents/a2/x"]) == list(range(20))
+
+
+@pytest.mark.timeout(30)
+def test_mode_none_records_nothing_and_knows_only_the_agents_it_saw() -> None:
+    dash = Dashboard("none", mode="none", agent_ids=["a1", "a7"])
+    assert isinstance(dash.recording, NullRecording)
+    for key, p in fixture.synthetic_stream("none", ["a1", "a2"], 5):
+        dash.handle(key, p)
+    dash.close()
+    assert dash.mode == "none" and dash.rrd_path is None and dash.grpc_url is None and dash.viewer_url is None
+    assert dash.blueprints_sent == 0
+    assert dash.agents == ["a1", "a2"]
+    assert dash.samples["agent"] == 10 and dash.dropped == 0
+    assert dash.mapper.drain(force=True) == []
+
+
+@pytest.mark.timeout(60)
+def test_the_file_holds_exactly_the_rows_the_mapping_produced(saved: tuple[Path, Dashboard, int]) -> None:
+    from cmda.dashboard.mapping import ColumnBatch, TelemetryMapper
+
+    path, dash, _ = saved
+    assert isinstance(dash.recording, RerunRecording)
+    mapper = TelemetryMapper(RUN, flush_every=16)
+    for _key, p in fixture.synthetic_stream(RUN, AGENTS, STEPS):
+        mapper.add(codec.decode(p))
+    rows: dict[str, list[int]] = {}
+    for b in mapper.drain(force=True):
+        if isinstance(b, ColumnBatch):
+            rows.setdefault("/" + b.path, []).extend(b.steps.tolist())
+    file_rows = {e: s for e, s in _temporal_steps(path).items() if e != "/events"}
+    assert {e: sorted(s) for e, s in file_rows.items()} == {e: sorted(s) for e, s in rows.items()}

@@ -1,0 +1,211 @@
+"""The live dashboard: an observer of a run's telemetry (docs/dashboard.md).
+
+A :class:`Dashboard` decodes telemetry samples (``cmda/<run>/tel/<kind>/<sender>``, see
+:mod:`cmda.wire.keys`) with :mod:`cmda.wire.codec`, maps them with a
+:class:`~cmda.dashboard.mapping.TelemetryMapper` and sends what the mapping produces to a
+:class:`~cmda.dashboard.sinks.Recording`: a :class:`~cmda.dashboard.sinks.RerunRecording` for the
+modes ``save``, ``serve`` and ``spawn``, a :class:`~cmda.dashboard.sinks.NullRecording` for
+``none`` (decode and count only). The blueprint and styles come from :mod:`cmda.dashboard.blueprint`.
+
+Cost: rows are buffered per entity group and sent with ``send_columns`` every ``flush_every``
+rows (or after ``max_latency_s``, or on :meth:`Dashboard.flush`), one vector ``Scalars`` entity
+per quantity (never one entity per scalar). ``benchmarks/dashboard_overhead.py`` measures the
+overhead.
+
+:func:`run_dashboard` attaches a dashboard to a :class:`cmda.transport.base.Transport`;
+``cmda dashboard`` is :mod:`cmda.commands.dashboard`.
+"""
+
+from __future__ import annotations
+
+import queue
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterable, Sequence
+from typing import Any
+
+from cmda.dashboard.blueprint import build_blueprint, series_style, text_document
+from cmda.dashboard.mapping import ColumnBatch, Document, Layout, LogLine, Output, SeriesStyle, TelemetryMapper
+from cmda.dashboard.sinks import MODES, NullRecording, Recording, RerunRecording
+from cmda.wire import codec, keys
+
+
+class Dashboard:
+    """Decodes telemetry samples and logs them to one Rerun recording (see the module doc).
+
+    Not thread-safe: call :meth:`handle`, :meth:`flush` and :meth:`close` from one thread
+    (:func:`run_dashboard` does; the in-process runner calls ``handle`` from its pump loop).
+    """
+
+    def __init__(self, run_id: str, *, mode: str = "save", rrd_path: str | None = None,
+                 grpc_port: int | None = None, web_port: int | None = None, application_id: str = "cmda",
+                 agent_ids: Sequence[str] = (), flush_every: int = 256, max_latency_s: float = 0.5,
+                 bind_ip: str = "127.0.0.1", web_viewer: bool = True, quiet: bool = False):
+        if mode not in MODES:
+            raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
+        self.run_id, self.application_id = run_id, application_id
+        self.flush_every, self.max_latency_s = max(1, int(flush_every)), float(max_latency_s)
+        self.quiet = quiet
+        self.received = 0          # samples given to handle()
+        self.dropped = 0           # undecodable (or inconsistent) samples, never raised
+        self.overflow = 0          # run_dashboard: samples lost to a full inbox
+        self.ignored = 0           # decodable but not for this dashboard (other run, not telemetry)
+        self.last_error: str | None = None
+        self._last_flush = time.monotonic()
+        self._closed = False
+        self.recording: Recording
+        if mode == "none":  # records nothing; its agents are only those seen (agent_ids are for the layout)
+            self.mapper = TelemetryMapper(run_id, flush_every=self.flush_every, build=False)
+            self.recording = NullRecording()
+        else:
+            self.mapper = TelemetryMapper(run_id, flush_every=self.flush_every, agent_ids=agent_ids)
+            self.recording = RerunRecording(run_id, mode=mode, rrd_path=rrd_path, grpc_port=grpc_port,
+                                            web_port=web_port, application_id=application_id, bind_ip=bind_ip,
+                                            web_viewer=web_viewer, blueprint=build_blueprint(agent_ids),
+                                            say=self._say)
+        self.samples: dict[str, int] = self.mapper.samples  # decoded samples of this run per message kind
+        self.mode = self.recording.mode
+        self.rrd_path = self.recording.rrd_path
+        self.grpc_url = self.recording.grpc_url        # serve/spawn mode: the gRPC URL viewers connect to
+        self.viewer_url = self.recording.viewer_url    # serve mode: the web viewer URL
+        if self.viewer_url and not self.quiet:
+            print(f"dashboard: web viewer at {self.viewer_url}", flush=True)
+
+    # ----------------------------------------------------------------- public API
+
+    @property
+    def agents(self) -> list[str]:
+        return self.mapper.agents
+
+    @property
+    def blueprints_sent(self) -> int:
+        return self.recording.blueprints_sent
+
+    def handle(self, key: str, payload: bytes) -> None:
+        """Decode one telemetry sample and buffer/log it. Never raises (bad input -> ``dropped``)."""
+        self.received += 1
+        if self._closed:
+            self.ignored += 1
+            return
+        try:
+            m = codec.decode(payload)
+        except Exception as exc:  # noqa: BLE001 - DecodeError and anything a hostile payload triggers
+            self.dropped += 1
+            self.last_error = f"{key}: {exc}"
+            return
+        try:
+            if self.mapper.add(m):
+                self._emit(self.mapper.drain())
+            else:
+                self.ignored += 1
+        except Exception as exc:  # noqa: BLE001 - an observer must never take the caller down
+            self.dropped += 1
+            self.last_error = f"{key}: {type(exc).__name__}: {exc}"
+            return
+        if self.mapper.pending and time.monotonic() - self._last_flush > self.max_latency_s:
+            self.flush()
+
+    def tick(self) -> None:
+        """Flush if the oldest buffered row is older than ``max_latency_s`` (call it when idle)."""
+        if self.mapper.pending and time.monotonic() - self._last_flush > self.max_latency_s:
+            self.flush()
+
+    def flush(self) -> None:
+        """Send every buffered row now."""
+        self._emit(self.mapper.drain(force=True))
+        self._last_flush = time.monotonic()
+
+    def close(self) -> None:
+        """Flush, close the recording (the .rrd gets its footer) and stop the web viewer."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self.flush()
+        except Exception as exc:  # noqa: BLE001 - still close the sinks so the file gets its footer
+            self.last_error = f"flush: {type(exc).__name__}: {exc}"
+            self._say(self.last_error)
+        finally:
+            self.recording.close()
+
+    def __enter__(self) -> Dashboard:  # noqa: PYI034 - not subclassed
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ----------------------------------------------------------------- helpers
+
+    def _say(self, text: str) -> None:
+        if not self.quiet:
+            print(f"dashboard: {text}", file=sys.stderr, flush=True)
+
+    def _emit(self, items: Iterable[Output]) -> None:
+        rec = self.recording
+        for item in items:
+            if isinstance(item, ColumnBatch):
+                rec.send(item)
+            elif isinstance(item, SeriesStyle):
+                rec.log_static(item.path, series_style(item))
+            elif isinstance(item, Document):
+                rec.log_static(item.path, text_document(item))
+            elif isinstance(item, LogLine):
+                rec.log_event(item)
+            elif isinstance(item, Layout):
+                rec.send_blueprint(build_blueprint(item.agents))
+            else:  # pragma: no cover - every Output is handled above
+                raise TypeError(f"not a mapping output: {type(item).__name__}")
+
+
+# --------------------------------------------------------------------------- runner
+
+
+def run_dashboard(run_id: str, *, transport: Any, mode: str = "save", rrd_path: str | None = None,
+                  stop: threading.Event, on_ready: Callable[[Dashboard], None] | None = None,
+                  queue_size: int = 200_000, **options: Any) -> Dashboard:
+    """Attach a :class:`Dashboard` to ``transport`` until ``stop`` is set; returns it closed.
+
+    The transport callback only enqueues (it runs on Zenoh's thread); decoding and logging
+    happen on the calling thread. A full queue drops the sample and counts it in
+    ``dashboard.overflow``. ``options`` go to :class:`Dashboard`.
+    """
+    dash = Dashboard(run_id, mode=mode, rrd_path=rrd_path, **options)
+    inbox: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize=queue_size)
+    closing = threading.Event()
+
+    def on_sample(key: str, payload: bytes) -> None:
+        if closing.is_set():
+            return
+        try:
+            inbox.put_nowait((key, payload))
+        except queue.Full:
+            dash.overflow += 1
+
+    handle = None
+    try:
+        handle = transport.subscribe(keys.all_telemetry(run_id), on_sample)
+        if on_ready is not None:
+            on_ready(dash)
+        while not stop.is_set():
+            try:
+                key, payload = inbox.get(timeout=0.1)
+            except queue.Empty:
+                dash.tick()
+                continue
+            dash.handle(key, payload)
+    finally:
+        closing.set()
+        if handle is not None and hasattr(handle, "undeclare"):
+            try:
+                handle.undeclare()
+            except Exception:  # noqa: BLE001, S110 - the session may already be gone
+                pass
+        while True:
+            try:
+                key, payload = inbox.get_nowait()
+            except queue.Empty:
+                break
+            dash.handle(key, payload)
+        dash.close()
+    return dash
