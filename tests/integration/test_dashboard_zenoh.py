@@ -1,7 +1,7 @@
 """The dashboard as its own process on a real Zenoh session (loopback, multicast off).
 
 A publisher process (tests/integration/_telemetry_fixture.py) listens on a free port and
-publishes synthetic telemetry; ``python -m cmda.dashboard --connect ...`` attaches to it.
+publishes synthetic telemetry; ``cmda dashboard --connect ...`` attaches to it.
 Processes come from the ``spawn`` fixture (conftest.py): own process group, reaped at teardown.
 """
 
