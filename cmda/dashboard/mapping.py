@@ -39,7 +39,7 @@ _SCALARS = (("weight_error", "weight_error"), ("lyapunov", "V_a"), ("source", "s
 _BOUNDS = ("x_bounds", "u_bounds", "x_r_bounds", "u_r_bounds", "neg_W")
 _COORD = ("solve_ms", "step_ms", "failures")
 _LINK = ("loss_rate", "delay_ms", "dropped", "in_flight")
-_LEVELS = {"info": "INFO", "warn": "WARN", "warning": "WARN", "error": "ERROR"}
+_LEVEL = {"info": "INFO", "warn": "WARN", "warning": "WARN", "error": "ERROR"}
 
 
 def _safe(name: str) -> str:
@@ -147,11 +147,9 @@ class _AgentState:
 
 
 class TelemetryMapper:
-    """Buffers one run's decoded telemetry and turns it into :data:`Output` s (see the module doc).
+    """One run's decoded telemetry -> :data:`Output` s (module doc); ``agent_ids`` are known from the start.
 
-    ``agent_ids`` are known from the start (no :class:`Layout` for them). With ``build=False`` the
-    mapper only validates, counts and tracks the agents: buffered rows are dropped at each flush
-    point and nothing is output (a dashboard that records nothing).
+    ``build=False``: validate, count and track the agents only; rows are dropped, nothing is output.
     """
 
     def __init__(self, run_id: str, *, flush_every: int = 256, agent_ids: Iterable[str] = (), build: bool = True):
@@ -175,8 +173,7 @@ class TelemetryMapper:
     def add(self, m: object) -> bool:
         """Take one decoded message; False if it is not telemetry of this run (nothing done).
 
-        Raises (``ValueError`` and whatever a malformed message triggers) on inconsistent input;
-        what was counted and buffered before the error stays.
+        Raises on inconsistent input (``ValueError``); what was counted and buffered before stays.
         """
         hdr = getattr(m, "header", None)
         if hdr is None or hdr.run_id != self.run_id:
@@ -288,12 +285,8 @@ class TelemetryMapper:
         self._style_bounds(f"agents/{a}/u_r_bounds", "U_r", nu, iu, 0.3)
 
     def _on_event(self, m: msg.Event) -> None:
-        if not self.build:
-            return
-        level = _LEVELS.get(m.level.lower(), "INFO")
-        self._put(LogLine(int(m.header.step), f"[{m.header.sender}] {m.text}", level))
-
-    # ----------------------------------------------------------------- styling
+        if self.build:
+            self._put(LogLine(int(m.header.step), f"[{m.header.sender}] {m.text}", _LEVEL.get(m.level.lower(), "INFO")))
 
     def _style_agent(self, a: str, st: _AgentState) -> None:
         if not self.build or a in self._styled:

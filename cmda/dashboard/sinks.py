@@ -154,7 +154,8 @@ class RerunRecording:
         return self._index
 
     def send(self, batch: ColumnBatch) -> None:
-        self.rec.send_columns(batch.path, indexes=self._indexes(batch), columns=rr.Scalars.columns(scalars=batch.values))
+        self.rec.send_columns(batch.path, indexes=self._indexes(batch),
+                              columns=rr.Scalars.columns(scalars=batch.values))
 
     def log_static(self, path: str, archetype: Any) -> None:
         self.rec.log(path, archetype, static=True)
