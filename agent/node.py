@@ -1,10 +1,20 @@
-"""The agent node: wires the agent's numeric core to a transport.
+"""The agent node: one loop that drives the agent's engine over a transport, under any clock.
 
-Per step ``t``: publish the observation (``x_t``, ``u^a_t``, what was applied at ``t-1``),
-wait for the command for ``t`` (lockstep: until it comes; realtime: until the deadline),
-choose ``u^m`` (fresh command, buffered plan, or fallback), apply ``sat_U(u^m + u^a)`` to the
-true plant, update ``K``, publish telemetry. The same class runs in-process (driven by
-:meth:`cmda.transport.InprocBus.pump`) and in its own process (driven by :meth:`run`).
+Per step ``t``: at the tick of ``t`` (the clock's) publish the observation; hand every command
+that comes to the engine; the *window* of ``t`` closes when the command for ``t`` arrives (or,
+from an emulated link in virtual time, the Envelope of step ``t``: what has arrived by the
+clock's cutoff is released), or when the clock's deadline for ``t`` passes (a deadline miss).
+Then the engine applies one step (``sat_U(u^m + u^a)`` to the true plant, ``K`` update) and the
+node publishes its telemetry. The join (step 0) has no deadline, since the coordinator solves the
+governor first; its answer anchors the clock. A lost coordinator (liveliness token gone, or
+silence for ``coordinator_timeout`` while waiting without a deadline) is reported once; the
+engine then plays the buffered plan, then the fallback, paced by the clock's deadlines (a
+clock without deadlines plays on at once).
+
+Drivers: :meth:`run` blocks on the inbox (a process over Zenoh); :meth:`poll` handles what the
+inbox holds and what the clock says is due, and returns (the in-process scheduler,
+:mod:`cmda.harness.inproc`, and tests). Transport callbacks only enqueue. Every command passes
+:meth:`_on_command` on its way to :meth:`agent.engine.AgentEngine.offer`.
 """
 
 from __future__ import annotations
@@ -16,102 +26,71 @@ from typing import Any
 
 import numpy as np
 
-from agent import adaptive
-from agent import buffer as buf
-from agent.core import AgentParams, AgentState, StepOutput, adaptive_component, initial_state, step
+from agent.core import AgentParams
+from agent.engine import AgentEngine
 from cmda.node.base import NodeBase
-from cmda.records import percentiles, save_record
+from cmda.node.clock import Clock, LinkSender, LockstepClock
+from cmda.records import save_record
 from cmda.scenario.experiment import Experiment
 from cmda.transport.base import Transport
-from cmda.transport.inproc import InprocTransport
 from cmda.wire import codec, keys
-from cmda.wire.messages import AgentInfo, AgentTelemetry, Command, Envelope, Event, Observation
+from cmda.wire.messages import AgentInfo, Command, Envelope, Event
+
+LOST = "__coordinator_lost__"  # inbox marker: the coordinator's liveliness token disappeared
 
 
 class AgentNode(NodeBase):
-    def __init__(self, exp: Experiment, agent_id: str, transport: Transport, run_id: str, *, adapt: bool = True,
-                 steps: int | None = None, clock: str = "lockstep", time_scale: float = 1.0,
-                 uplink: Any = None, state_file: Path | None = None):
+    def __init__(self, exp: Experiment, agent_id: str, transport: Transport, run_id: str, *,
+                 clock: Clock | None = None, adapt: bool = True, steps: int | None = None, uplink: Any = None,
+                 state_file: Path | None = None):
         super().__init__(run_id, agent_id)
         self.exp, self.tr = exp, transport
-        spec = exp.agent(agent_id)
-        self.spec = spec
+        self.spec = spec = exp.agent(agent_id)
         rt = exp.runtime
-        self.fallback, self.use_buffer = rt.fallback, rt.plan_buffer
-        self.params = AgentParams(spec.model, spec.features, spec.W, spec.U, exp.Gamma, exp.epsilon,
-                                  exp.dt, adapt)
-        self.steps = steps if steps is not None else exp.steps
-        self.clock, self.time_scale = clock, time_scale
-        self.state: AgentState = initial_state(spec.x0, spec.model.m, spec.features.q)
+        self.fallback = rt.fallback
+        self.clock: Clock = clock if clock is not None else LockstepClock(exp.dt, rt.deadline)
+        params = AgentParams(spec.model, spec.features, spec.W, spec.U, exp.Gamma, exp.epsilon, exp.dt, adapt)
+        self.engine = AgentEngine(params, spec.x0, steps=steps if steps is not None else exp.steps,
+                                  fallback=rt.fallback, use_buffer=rt.plan_buffer)
+        self.steps = self.engine.steps
         self.state_file = Path(state_file) if state_file else None
-        self.resumed_from: int | None = None
-        self.plan: buf.Plan | None = None
-        self.last_u_m = np.zeros(spec.model.m)
-        self.last_sel: buf.Selection | None = None
-        self.last_cmd: Command | None = None
         self.done = False
         self.coordinator_lost = False
-        self.deadline_misses = 0
-        self.commands_missed = 0
-        self.plan_steps = 0
-        self.fallback_steps = 0
-        self.saturated_steps = 0
-        self.sent_at: dict[int, float] = {}
-        self.rtt_ms: list[float] = []
-        # netem: this agent's uplink (a netem.Link, None: no emulation); the downlink is the coordinator's
-        self.uplink = None
-        self.pending: list[tuple[float, int, Command]] = []  # lockstep: commands not yet arrived (virtual time)
-        self.deadline_frac = rt.deadline
-        self.Gi = self.params.Gamma_inv
-        self._V_next: float | None = None  # V_a of the K the next step starts from
-        self.rec: dict[str, list[Any]] = {k: [] for k in
-                                          ("x", "u_mpc", "u_adapt", "u", "K", "V_a", "source", "saturated",
-                                           "x_ref", "u_ref", "rtt_ms")}
+        self._started = False
+        self._open: int | None = None  # the step whose window is open (its observation is out)
         self._k_cmd = keys.cmd(run_id, agent_id)
         self._k_obs = keys.obs(run_id, agent_id)
         self._k_tel = keys.telemetry(run_id, "agent", agent_id)
         self._k_info = keys.telemetry(run_id, "agent_info", agent_id)
         self._k_event = keys.telemetry(run_id, "event", agent_id)
-        self.direct = isinstance(transport, InprocTransport)
+        # netem: this agent's uplink (a netem.Link, None: no emulation); the downlink is the coordinator's
+        self.uplink: LinkSender | None = None
         if uplink is not None:
-            from cmda.transport.emulated import LockstepSender, RealtimeSender
-
-            self.uplink = (RealtimeSender(uplink, lambda data: self.tr.publish(self._k_obs, data))
-                           if clock == "realtime" else LockstepSender(uplink))
+            self.uplink = self.clock.link_sender(uplink, lambda data: self.tr.publish(self._k_obs, data), self.header)
             self._k_link = keys.telemetry(run_id, "link", f"{agent_id}-up")
-        transport.subscribe(self._k_cmd, self._on_bytes)
+        transport.subscribe(self._k_cmd, self.enqueue)
         transport.watch_liveliness(keys.all_alive(run_id, keys.COORDINATOR), self._on_coordinator)
-        self._coordinator_seen = False
 
-    # ----------------------------------------------------------------- transport callbacks
-
-    def _on_bytes(self, key: str, payload: bytes) -> None:
-        if self.direct:
-            self.handle(key, payload)
-        else:
-            self.enqueue(key, payload)
+    @property
+    def resumed_from(self) -> int | None:
+        return self.engine.resumed_from
 
     def _on_coordinator(self, key: str, alive: bool) -> None:
-        if alive:
-            self._coordinator_seen = True
-        elif not self.done:
-            self.inbox.put(("__coordinator_lost__", b""))
+        if not alive and not self.done:
+            self.inbox.put((LOST, b""))
 
-    # ----------------------------------------------------------------- protocol
+    # ----------------------------------------------------------------- restarts
 
     def resume(self) -> bool:
         """Restore ``(step, x, K)`` from the state file of an earlier incarnation, if there is one."""
         if self.state_file is None or not self.state_file.exists():
             return False
         with np.load(self.state_file) as z:
-            K, x, step = z["K"], z["x"], int(z["step"])
-            last_u_m = z["last_u_m"]
-        if K.shape != self.state.K.shape or x.shape != self.state.x.shape:
-            raise ValueError(f"{self.state_file}: expected K {self.state.K.shape} and x {self.state.x.shape}, "
-                             f"got K {K.shape} and x {x.shape}")
-        self.state = AgentState(step, x, K)
-        self.last_u_m = last_u_m
-        self.resumed_from = step
+            K, x, step, last_u_m = z["K"], z["x"], int(z["step"]), z["last_u_m"]
+        try:
+            self.engine.restore(step, x, K, last_u_m)
+        except ValueError as exc:
+            raise ValueError(f"{self.state_file}: {exc}") from None
         self.log("info", f"resumed at step {step} with the learned weights of {self.state_file}")
         return True
 
@@ -123,255 +102,180 @@ class AgentNode(NodeBase):
         from cmda.records import atomic_write_bytes
 
         b = io.BytesIO()
-        np.savez(b, step=self.state.step, x=self.state.x, K=self.state.K, last_u_m=self.last_u_m)
+        np.savez(b, **self.engine.snapshot())
         atomic_write_bytes(self.state_file, b.getvalue())
 
+    # ----------------------------------------------------------------- publishing
+
     def start(self) -> None:
+        """Declare the token, publish the agent's info and the observation of its first step."""
         self.tr.declare_token(keys.alive(self.run_id, "agent", self.sender))
         self.publish_info()
-        self._publish_obs()
+        self._started = True
+        self.clock.start(self.engine.step)
+        self._open_window()
 
     def publish_info(self) -> None:
         s = self.spec
-        info = AgentInfo(self.header(self.state.step), s.X.lo, s.X.hi, s.U.lo, s.U.hi, -s.W, self.exp.dt, self.steps)
+        info = AgentInfo(self.header(self.engine.step), s.X.lo, s.X.hi, s.U.lo, s.U.hi, -s.W, self.exp.dt,
+                         self.steps)
         self.tr.publish(self._k_info, codec.encode(info))
 
     def event(self, level: str, text: str) -> None:
         self.log(level, text)
-        self.tr.publish(self._k_event, codec.encode(Event(self.header(self.state.step), level, text)))
+        self.tr.publish(self._k_event, codec.encode(Event(self.header(self.engine.step), level, text)))
 
     def _publish_obs(self, final: bool = False) -> None:
-        s = self.state
-        _, u_a = adaptive_component(self.params, s)
-        sel = self.last_sel
-        obs = Observation(self.header(s.step), s.x, u_a,
-                          sel.plan_id if sel else -1, sel.plan_index if sel else -1,
-                          self.last_u_m, sel.source if sel else -1, final)
-        self.sent_at[s.step] = time.perf_counter()
-        data = codec.encode(obs)
-        if self.uplink is None or final or s.step == 0:
+        t = self.engine.step
+        data = codec.encode(self.engine.observation(self.header(t), sent_at=time.perf_counter(), final=final))
+        if self.uplink is None or final or t == 0:
             # the join (step 0) and the final observation are control-plane: never emulated
             self.tr.publish(self._k_obs, data)
-        elif self.clock == "realtime":
-            self.uplink.send(data, s.step)
         else:
-            arrivals = self.uplink.fate(data, s.step * self.exp.dt, s.step)
-            env = Envelope(self.header(s.step), self.uplink.name, arrivals, data if arrivals.size else b"")
-            self.tr.publish(self._k_obs, codec.encode(env))
+            self.uplink.send(data, t, self.clock.tick_at(t))
         if self.uplink is not None and not final:
-            self._publish_link_telemetry(s.step)
+            from cmda.transport.emulated import link_telemetry
 
-    def _publish_link_telemetry(self, step: int) -> None:
-        from cmda.transport.emulated import link_telemetry
+            self.tr.publish(self._k_link, codec.encode(link_telemetry(self.header(t), self.uplink)))
 
-        self.tr.publish(self._k_link, codec.encode(link_telemetry(self.header(step), self.uplink)))
+    # ----------------------------------------------------------------- the step window
 
-    def handle(self, key: str, payload: bytes) -> None:
-        """Lockstep handling of one incoming command or emulated-link envelope."""
+    def _open_window(self) -> None:
+        self._open = self.engine.step
+        self._publish_obs()
+
+    def _deadline(self, t: int) -> float | None:
+        return None if t == 0 else self.clock.deadline(t)  # the join waits for the governor
+
+    def _close(self, *, received: bool, deadline_missed: bool = False) -> None:
+        """The window of the current step has closed: apply the step and publish what follows."""
+        t, self._open = self._open, None
+        report = self.engine.advance(received=received, deadline_missed=deadline_missed)
+        self.tr.publish(self._k_tel, codec.encode(report.telemetry(self.header(report.step))))
+        self._persist()
+        if self.engine.done:
+            self._finish()
+        elif t == 0:
+            self.clock.start(1)  # the join's answer anchors the clock: the governor's solve is not plant time
+
+    def _finish(self) -> None:
+        if self.uplink is not None:
+            self.uplink.finish(self.clock.tick_at(self.engine.step))
+        self.engine.finish()
+        self._publish_obs(final=True)
+        self.done = True
+
+    def _on_message(self, key: str, payload: bytes) -> None:
+        if key == LOST:
+            return self._lose("its liveliness token disappeared")
         msg = self.accept(payload, (Command, Envelope), sender=keys.COORDINATOR)
         if msg is None or self.done:
             return
         if isinstance(msg, Envelope):
             return self._on_envelope(msg)
-        self._store(msg)
-        if msg.start_step == self.state.step:
-            self._advance(received=True)
+        self._on_command(msg)
+
+    def _on_command(self, cmd: Command) -> None:
+        self.engine.offer(cmd, received_at=time.perf_counter())
+        if self.coordinator_lost:
+            self.coordinator_lost = False
+            self.event("info", f"coordinator back at step {self.engine.step}")
+        if cmd.start_step == self._open:
+            self._close(received=True)
 
     def _on_envelope(self, env: Envelope) -> None:
-        """The coordinator's step ``s`` has passed; release what has arrived by our deadline."""
+        """The coordinator's step ``s`` has passed (virtual time); release what has arrived by our cutoff."""
         if env.deliver_at.size:
             cmd = self.accept(env.payload, Command, sender=keys.COORDINATOR)
             if cmd is not None:
                 for t_arr in env.deliver_at:
-                    self.pending.append((float(t_arr), cmd.plan_id, cmd))
-        if env.header.step != self.state.step:
+                    self.engine.offer(cmd, float(t_arr))
+        t = self._open
+        if t is None or env.header.step != t:
             return
-        t = self.state.step
-        now = (t + self.deadline_frac) * self.exp.dt
-        self.pending.sort(key=lambda p: (p[0], p[1]))
-        due = [p for p in self.pending if p[0] <= now + 1e-12]
-        self.pending = [p for p in self.pending if p[0] > now + 1e-12]
-        for _, _, cmd in due:
-            self._store(cmd)
-        received = self.plan is not None and self.plan.start_step == t
-        self._advance(received=received)
+        self.engine.release(self.clock.cutoff(t), received_at=time.perf_counter())
+        self._close(received=self.engine.has_plan_for(t))
 
-    def _store(self, cmd: Command) -> None:
-        t_rx = time.perf_counter()
-        sent = self.sent_at.pop(cmd.start_step, None)
-        if sent is not None:
-            self.rtt_ms.append((t_rx - sent) * 1e3)
-        incoming = buf.Plan(cmd.plan_id, cmd.start_step, cmd.u_plan)
-        if buf.newer(self.plan, incoming):
-            self.plan = incoming
-            self.last_cmd = cmd
-
-    def _advance(self, *, received: bool) -> None:
-        """Apply one step with the best available ``u^m`` and publish what follows."""
-        t = self.state.step
-        sel = buf.select(self.plan, t, self.fallback, self.last_u_m, self.spec.model.m, self.use_buffer)
-        if not received:
-            self.commands_missed += 1
-        if sel.source == buf.PLAN:
-            self.plan_steps += 1
-        elif sel.source == buf.FALLBACK:
-            self.fallback_steps += 1
-        s0 = self.state
-        self.state, out = step(self.params, s0, sel.u_m, sel.apply_adaptive)
-        self.last_sel, self.last_u_m = sel, np.asarray(sel.u_m, float)
-        self._record(s0, out, sel)
-        self._persist()
-        if self.state.step >= self.steps:
-            self._finish()
-        elif self.clock != "realtime":
-            self._publish_obs()  # realtime: published at the next tick
-
-    def _record(self, s0: AgentState, out: StepOutput, sel: buf.Selection) -> None:
-        r = self.rec
-        r["x"].append(s0.x)
-        r["u_mpc"].append(out.u_m)
-        r["u_adapt"].append(out.u_a if sel.apply_adaptive else np.zeros_like(out.u_a))
-        r["u"].append(out.u)
-        r["K"].append(s0.K)
-        V_t = self._V_next if self._V_next is not None else adaptive.lyapunov(s0.K, self.spec.W, self.Gi)
-        r["V_a"].append(V_t)
-        r["source"].append(sel.source)
-        r["saturated"].append(out.saturated)
-        self.saturated_steps += int(out.saturated)
-        c = self.last_cmd
-        x_ref = c.x_ref if c is not None and c.start_step == s0.step else np.full(self.spec.model.d, np.nan)
-        u_ref = c.u_ref if c is not None and c.start_step == s0.step else np.full(self.spec.model.m, np.nan)
-        r["x_ref"].append(x_ref)
-        r["u_ref"].append(u_ref)
-        rtt = self.rtt_ms[-1] if self.rtt_ms and sel.source == buf.FRESH else float("nan")
-        r["rtt_ms"].append(rtt)
-        Kn = out.K_next
-        self._V_next = adaptive.lyapunov(Kn, self.spec.W, self.Gi)  # V_a(K_{t+1}): telemetry now, record next
-        tel = AgentTelemetry(self.header(s0.step), s0.step * self.exp.dt, s0.x, x_ref, u_ref, out.u_m,
-                             r["u_adapt"][-1], out.u, Kn, float(np.linalg.norm(Kn + self.spec.W)),
-                             self._V_next, sel.source, out.saturated, self.deadline_misses, rtt)
-        self.tr.publish(self._k_tel, codec.encode(tel))
-
-    def _finish(self) -> None:
-        if self.uplink is not None:
-            self.uplink.finish(self.state.step * self.exp.dt)
-        self.rec["x"].append(self.state.x)
-        self.rec["K"].append(self.state.K)
-        self.rec["V_a"].append(self._V_next if self._V_next is not None
-                               else adaptive.lyapunov(self.state.K, self.spec.W, self.Gi))
-        self._publish_obs(final=True)
-        self.done = True
-
-    # ----------------------------------------------------------------- process drivers
-
-    def run(self, *, coordinator_timeout: float | None = None) -> None:
-        """Drive the node from its inbox (Zenoh): lockstep or realtime."""
-        timeout = coordinator_timeout or self.exp.runtime.coordinator_timeout
-        if self.clock == "realtime":
-            return self._run_realtime(timeout)
-        self.start()
-        while not self.done:
-            if self.coordinator_lost:
-                self._drain_nonblocking()
-                if not self.done:
-                    self._advance(received=False)
-                continue
-            try:
-                key, payload = self.inbox.get(timeout=timeout)
-            except queue.Empty:
-                self._lose_coordinator(f"no command for step {self.state.step} within {timeout:g} s")
-                continue
-            if key == "__coordinator_lost__":
-                self._lose_coordinator("its liveliness token disappeared")
-                continue
-            self.handle(key, payload)
-
-    def _drain_nonblocking(self) -> None:
-        while True:
-            try:
-                key, payload = self.inbox.get_nowait()
-            except queue.Empty:
-                return
-            if key.startswith("__"):
-                continue
-            cmd = self.accept(payload, Command, sender=keys.COORDINATOR)
-            if cmd is not None:
-                self._store(cmd)
-                if self.coordinator_lost:
-                    self.coordinator_lost = False
-                    self.event("info", f"coordinator back at step {self.state.step}")
-
-    def _lose_coordinator(self, why: str) -> None:
+    def _lose(self, why: str) -> None:
         if not self.coordinator_lost:
             self.coordinator_lost = True
-            self.event("warn", f"lost the coordinator at step {self.state.step} ({why}); "
+            self.event("warn", f"lost the coordinator at step {self.engine.step} ({why}); "
                                f"playing the buffered plan, then the '{self.fallback}' fallback")
 
-    def _run_realtime(self, timeout: float) -> None:
-        """Tick on the wall clock at ``dt / time_scale``; a late command is a deadline miss."""
-        period = self.exp.dt / self.time_scale
-        deadline = self.exp.runtime.deadline * period
+    # ----------------------------------------------------------------- the loop
+
+    def _turn(self, timeout: float | None) -> int | None:
+        """One turn of the loop: open the next window at its tick, close the open one at its deadline, or
+        handle one message. ``timeout`` None never blocks and returns None when nothing is due;
+        otherwise it is how long the coordinator may stay silent while a window waits without deadline."""
+        t = self.engine.step
+        if self._open is None:  # between windows: the tick of t
+            tick = self.clock.tick_at(t)
+            if timeout is None and self.clock.until(tick) > 0:
+                return None
+            self.clock.sleep_until(tick)
+            self._open_window()
+            return 0
+        deadline = self._deadline(t)
+        if deadline is not None:
+            wait: float | None = self.clock.until(deadline)
+            if wait <= 0:
+                self._close(received=False, deadline_missed=True)
+                return 0
+        elif self.coordinator_lost:
+            wait = 0.0
+        else:
+            wait = timeout
+        try:
+            if timeout is None or not wait:
+                key, payload = self.inbox.get_nowait()
+            else:
+                key, payload = self.inbox.get(timeout=wait)
+        except queue.Empty:
+            if deadline is None and self.coordinator_lost:
+                self._close(received=False)  # no deadline to wait for and no coordinator: play on
+                return 0
+            if timeout is None:
+                return None
+            if deadline is None:
+                self._lose(f"no command for step {t} within {timeout:g} s")
+            return 0
+        self._on_message(key, payload)
+        return 1
+
+    def run(self, stop: Any = None, *, coordinator_timeout: float | None = None) -> None:
+        """Start, then drive the node until its last step (or until ``stop`` is set), blocking on the inbox."""
+        timeout = coordinator_timeout or self.exp.runtime.coordinator_timeout
         self.start()
-        # step 0 waits for the first command (the coordinator solves the governor at join)
-        while not self.done and self.state.step == 0:
-            try:
-                key, payload = self.inbox.get(timeout=timeout)
-            except queue.Empty:
-                self._lose_coordinator(f"no first command within {timeout:g} s")
-                self._advance(received=False)
-                break
-            if key.startswith("__"):
-                continue
-            self.handle(key, payload)
-        t0 = time.perf_counter() - period * self.state.step
+        while not self.done and not (stop is not None and stop.is_set()):
+            self._turn(timeout)
+
+    def poll(self) -> int:
+        """Handle what the inbox holds and what the clock says is due, without blocking; the number of
+        messages handled. Call :meth:`start` first."""
+        if not self._started:
+            raise RuntimeError(f"agent {self.sender}: poll() before start()")
+        n = 0
         while not self.done:
-            t = self.state.step
-            tick = t0 + t * period
-            delay = tick - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
-            self._publish_obs()
-            received = False
-            while True:
-                remaining = tick + deadline - time.perf_counter()
-                if remaining <= 0:
-                    break
-                try:
-                    key, payload = self.inbox.get(timeout=remaining)
-                except queue.Empty:
-                    break
-                if key.startswith("__"):
-                    self._lose_coordinator("its liveliness token disappeared")
-                    continue
-                cmd = self.accept(payload, Command, sender=keys.COORDINATOR)
-                if cmd is None:
-                    continue
-                self._store(cmd)
-                if cmd.start_step == t:
-                    received = True
-                    break
-            if not received:
-                self.deadline_misses += 1
-            self._advance(received=received)
+            got = self._turn(None)
+            if got is None:
+                break
+            n += got
+        return n
 
     # ----------------------------------------------------------------- outputs
 
     def arrays(self) -> dict[str, np.ndarray]:
-        r = self.rec
-        T = len(r["u"])
-        out = {k: np.asarray(v, dtype=float) for k, v in r.items()}
-        out["t"] = (np.arange(T + 1) + (self.resumed_from or 0)) * self.exp.dt
-        out["source"] = np.asarray(r["source"], dtype=np.int8)
-        out["saturated"] = np.asarray(r["saturated"], dtype=bool)
-        return out
+        return self.engine.arrays()
 
     def counters(self) -> dict[str, Any]:
-        return {"agent": self.sender, "steps": len(self.rec["u"]), "deadline_misses": self.deadline_misses,
-                "commands_missed": self.commands_missed, "plan_steps": self.plan_steps,
-                "fallback_steps": self.fallback_steps, "saturated_steps": self.saturated_steps,
+        c = self.engine.counters()
+        return {"agent": self.sender, "steps": c["steps"], "deadline_misses": c["deadline_misses"],
+                "commands_missed": c["commands_missed"], "plan_steps": c["plan_steps"],
+                "fallback_steps": c["fallback_steps"], "saturated_steps": c["saturated_steps"],
                 "decode_errors": self.decode_errors, "rejected": dict(self.rejected),
-                "round_trip_ms": percentiles(self.rtt_ms),
-                "coordinator_lost": self.coordinator_lost, "resumed_from": self.resumed_from, "events": self.events,
+                "round_trip_ms": c["round_trip_ms"], "coordinator_lost": self.coordinator_lost,
+                "resumed_from": c["resumed_from"], "events": self.events,
                 "links": {"up": self.uplink.counters()} if self.uplink is not None else {}}
 
     def save(self, directory: Path) -> None:

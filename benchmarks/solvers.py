@@ -110,9 +110,9 @@ def closed_loop(scenario: str, repeat: int, steps: int | None, log: Path) -> dic
     current = [0]
     orig = core.AgentController.command
 
-    def command(self, step, x, u_a):  # type: ignore[no-untyped-def]
+    def command(self, joined, step, x, u_a):  # type: ignore[no-untyped-def]
         c0 = time.process_time()
-        plan = orig(self, step, x, u_a)
+        plan = orig(self, joined, step, x, u_a)
         cpu_by_ctrl[(current[0], self.agent.id)].append((time.process_time() - c0) * 1e3)
         statuses[plan.result.status] += 1
         iters.append(plan.result.iterations)
@@ -137,8 +137,8 @@ def closed_loop(scenario: str, repeat: int, steps: int | None, log: Path) -> dic
                     solve += s.solve_ms[1:]
                     first.append(s.solve_ms[0])
                     step_ms += s.step_ms[1:]
-                    gov.append(s.ctrl.ref.solve_ms)
-                    failures += s.ctrl.failures
+                    gov.append(s.joined.ref.solve_ms)
+                    failures += s.mpc_failures
     finally:
         core.AgentController.command = orig  # type: ignore[method-assign]
     cpu = [v for vs in cpu_by_ctrl.values() for v in vs[1:]]  # without the first (cold) solve, like solve_ms

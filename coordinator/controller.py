@@ -1,7 +1,11 @@
 """The coordinator's per-agent numerics: governor at join, tracking MPC per step.
 
-``AgentController`` holds the compiled solvers of one agent (built once) and its reference.
-It sees only nominal information (:class:`coordinator.design.NominalAgent`).
+``AgentController`` holds one agent's design (built offline, nominal information only:
+:class:`coordinator.design.NominalAgent`). :meth:`AgentController.join` solves the reference
+governor from the state the agent reports and builds its tracking MPC once: the result is a
+:class:`Joined` value, and :meth:`AgentController.command` needs one, so there is no command
+before the join. A failed solve is data (``MpcResult.ok`` False, the shifted previous plan):
+the caller counts it.
 """
 
 from __future__ import annotations
@@ -12,7 +16,7 @@ import numpy as np
 
 from coordinator.design import AgentDesign
 from coordinator.governor import Reference, solve_governor
-from coordinator.mpc import MpcResult, make_mpc
+from coordinator.mpc import LinearTrackingMPC, MpcResult, NonlinearTrackingMPC, make_mpc
 
 
 @dataclass(frozen=True)
@@ -23,27 +27,29 @@ class CommandPlan:
     u_ref: np.ndarray
 
 
+@dataclass(frozen=True)
+class Joined:
+    """An agent the coordinator has joined: its governor reference and its tracking MPC (the compiled
+    solver and its warm start, a resource built once)."""
+
+    ref: Reference
+    mpc: LinearTrackingMPC | NonlinearTrackingMPC
+
+
 class AgentController:
     def __init__(self, design: AgentDesign, *, adapt: bool = True):
         self.design, self.adapt = design, adapt
         self.agent = design.agent
-        self.ref: Reference | None = None
-        self.mpc = None
-        self.failures = 0
 
-    def join(self, x0: np.ndarray) -> Reference:
+    def join(self, x0: np.ndarray) -> Joined:
         """Solve the reference governor from the state the agent reports (raises GovernorInfeasible)."""
         d, a = self.design, self.agent
-        self.ref = solve_governor(a.model, np.asarray(x0, float), a.x_e, a.u_e, a.governor.horizon, d.Q_gov, d.R_gov,
-                                  d.X_r, d.U_r, max_horizon=a.governor.max_horizon)
-        self.mpc = make_mpc(a.model, self.ref, a.mpc.horizon, d.Q_mpc, d.R_mpc, d.Qf, a.mpc.beta, a.U,
-                            a.mpc.max_iter)
-        return self.ref
+        ref = solve_governor(a.model, np.asarray(x0, float), a.x_e, a.u_e, a.governor.horizon, d.Q_gov, d.R_gov,
+                             d.X_r, d.U_r, max_horizon=a.governor.max_horizon)
+        mpc = make_mpc(a.model, ref, a.mpc.horizon, d.Q_mpc, d.R_mpc, d.Qf, a.mpc.beta, a.U, a.mpc.max_iter)
+        return Joined(ref, mpc)
 
-    def command(self, step: int, x: np.ndarray, u_a: np.ndarray) -> CommandPlan:
-        if self.mpc is None or self.ref is None:
-            raise RuntimeError("command before join")
-        res = self.mpc.solve(np.asarray(x, float), step, np.asarray(u_a, float))
-        if not res.ok:
-            self.failures += 1
-        return CommandPlan(step, res, self.ref.x_at(step), self.ref.u_at(step))
+    def command(self, joined: Joined, step: int, x: np.ndarray, u_a: np.ndarray) -> CommandPlan:
+        """The tracking MPC's plan from ``x_t`` (``u + u^a_t`` in ``U``) and the reference at ``step``."""
+        res = joined.mpc.solve(np.asarray(x, float), step, np.asarray(u_a, float))
+        return CommandPlan(step, res, joined.ref.x_at(step), joined.ref.u_at(step))

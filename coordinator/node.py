@@ -6,6 +6,12 @@ observation with a command packet (the whole planned sequence). Agents that disa
 (liveliness token gone) are reported with how fast that was noticed; the others keep being
 served. Missing observations (netem) are bridged by predicting the state with the nominal
 model and the inputs the agent acknowledged.
+
+Drivers, as for the agent: :meth:`CoordinatorNode.run` blocks on the inbox (a process over
+Zenoh), :meth:`CoordinatorNode.poll` handles what the inbox holds and returns (the in-process
+scheduler). Transport callbacks only enqueue. The clock only decides the emulated links'
+time base (:meth:`cmda.node.clock.Clock.link_sender`): the coordinator answers each
+observation as it comes.
 """
 
 from __future__ import annotations
@@ -18,22 +24,24 @@ from typing import Any
 import numpy as np
 
 from cmda.node.base import NodeBase
+from cmda.node.clock import Clock, LinkSender, LockstepClock
 from cmda.records import percentiles, save_record
 from cmda.scenario.experiment import Experiment
 from cmda.transport.base import Transport
-from cmda.transport.inproc import InprocTransport
 from cmda.wire import codec, keys
 from cmda.wire.messages import Command, CoordinatorTelemetry, DesignInfo, Envelope, Event, Observation
-from coordinator.controller import AgentController
+from coordinator.controller import AgentController, Joined
 from coordinator.design import AgentDesign, design_all
 
 ROLE = keys.COORDINATOR
+ALIVE = "__alive__/"  # inbox marker: an agent's liveliness token appeared (b"1") or disappeared (b"0")
 
 
 class _Served:
     def __init__(self, ctrl: AgentController):
         self.ctrl = ctrl
-        self.joined = False
+        self.joined: Joined | None = None
+        self.mpc_failures = 0                  # solves that returned ok=False (the shifted previous plan)
         self.done = False
         self.lost = False
         self.last_seen = 0.0
@@ -54,42 +62,27 @@ class _Served:
 
 
 class CoordinatorNode(NodeBase):
-    def __init__(self, exp: Experiment, transport: Transport, run_id: str, *, adapt: bool = True,
-                 designs: dict[str, AgentDesign] | None = None, downlinks: dict[str, Any] | None = None,
-                 clock: str = "lockstep"):
+    def __init__(self, exp: Experiment, transport: Transport, run_id: str, *, clock: Clock | None = None,
+                 adapt: bool = True, designs: dict[str, AgentDesign] | None = None,
+                 downlinks: dict[str, Any] | None = None):
         super().__init__(run_id, ROLE)
         self.exp, self.tr, self.adapt = exp, transport, adapt
+        self.clock: Clock = clock if clock is not None else LockstepClock(exp.dt, exp.runtime.deadline)
         self.designs = designs or design_all(exp)
         self.served = {aid: _Served(AgentController(d, adapt=adapt)) for aid, d in self.designs.items()}
-        self.direct = isinstance(transport, InprocTransport)
-        self.clock = clock
-        self.downlinks: dict[str, Any] = {}
-        if downlinks:
-            from cmda.transport.emulated import LockstepSender, RealtimeSender
-
-            for aid, link in downlinks.items():
-                k = keys.cmd(run_id, aid)
-                self.downlinks[aid] = (RealtimeSender(link, lambda data, k=k: self.tr.publish(k, data))
-                                       if clock == "realtime" else LockstepSender(link))
+        self.downlinks: dict[str, LinkSender] = {}
+        for aid, link in (downlinks or {}).items():
+            k = keys.cmd(run_id, aid)
+            self.downlinks[aid] = self.clock.link_sender(link, lambda data, k=k: self.tr.publish(k, data), self.header)
         self.failed: str | None = None
         self._k_tel = keys.telemetry(run_id, "coordinator", ROLE)
         self._k_event = keys.telemetry(run_id, "event", ROLE)
-        transport.subscribe(keys.all_obs(run_id), self._on_bytes)
+        transport.subscribe(keys.all_obs(run_id), self.enqueue)
         transport.watch_liveliness(keys.all_alive(run_id, "agent"), self._on_agent_alive)
         transport.declare_token(keys.alive(run_id, ROLE, ROLE))
 
-    # ----------------------------------------------------------------- callbacks
-
-    def _on_bytes(self, key: str, payload: bytes) -> None:
-        if self.direct:
-            self.handle(key, payload)
-        else:
-            self.enqueue(key, payload)
-
     def _on_agent_alive(self, key: str, alive: bool) -> None:
-        self.inbox.put(("__alive__/" + keys.last_chunk(key), b"1" if alive else b"0"))
-        if self.direct:
-            self._drain()
+        self.inbox.put((ALIVE + keys.last_chunk(key), b"1" if alive else b"0"))
 
     @property
     def done(self) -> bool:
@@ -102,7 +95,8 @@ class CoordinatorNode(NodeBase):
     # ----------------------------------------------------------------- protocol
 
     def handle(self, key: str, payload: bytes) -> None:
-        if key.startswith("__alive__/"):
+        """One message from the inbox: an observation, an emulated-link Envelope or a liveliness change."""
+        if key.startswith(ALIVE):
             return self._liveliness(keys.last_chunk(key), payload == b"1")
         aid = keys.last_chunk(key)
         s = self.served.get(aid)
@@ -138,7 +132,8 @@ class CoordinatorNode(NodeBase):
     def _on_missing(self, aid: str, s: _Served, step: int) -> None:
         """Lockstep, lost observation: predict ``x_t`` with the nominal model and answer anyway."""
         s.last_seen = time.time()
-        if step <= s.last_step or not s.joined or s.x_hat is None:
+        joined = s.joined
+        if step <= s.last_step or joined is None or s.x_hat is None:
             return
         s.observations_missed += 1
         a = s.ctrl.agent
@@ -147,7 +142,7 @@ class CoordinatorNode(NodeBase):
         else:  # predict: the nominal model with the MPC component the agent applied if our last command
             # arrived; u^a is taken to cancel the disturbance, as in the MPC's own prediction
             x_pred = a.model.step(s.x_hat, a.U.clip(s.u_m + s.u_a) - s.u_a)
-        self._serve(aid, s, step, x_pred, s.u_a, predicted=True, arrival=None, t_in=time.perf_counter())
+        self._serve(aid, s, joined, step, x_pred, s.u_a, predicted=True, arrival=None, t_in=time.perf_counter())
 
     def _on_observation(self, aid: str, s: _Served, obs: Observation, arrival: float | None = None) -> None:
         t_in = time.perf_counter()
@@ -156,25 +151,26 @@ class CoordinatorNode(NodeBase):
             s.done = True
             link = self.downlinks.get(aid)
             if link is not None:
-                link.finish(obs.header.step * self.exp.dt)
+                link.finish(self.clock.tick_at(obs.header.step))
             return
         step = obs.header.step
         restarted = obs.header.seq < s.last_seq  # a new incarnation of the agent (sequence restarted)
         s.last_seq = obs.header.seq
-        if restarted and s.joined:
+        if restarted and s.joined is not None:
             self.event("info", f"agent {aid} restarted; resuming at step {step}")
             s.last_step = min(s.last_step, step - 1)
             s.lost = False
         if step <= s.last_step:
             return  # duplicate or stale
-        if not s.joined:
+        joined = s.joined
+        if joined is None:
             try:
-                ref = s.ctrl.join(obs.x)
+                joined = s.joined = s.ctrl.join(obs.x)
             except Exception as exc:  # GovernorInfeasible or a solver error: reported, node stops
                 self.failed = f"agent {aid}: {exc}"
                 self.event("error", self.failed)
                 return
-            s.joined = True
+            ref = joined.ref
             d = s.ctrl.design
             info = DesignInfo(self.header(step), aid, d.X_r.lo, d.X_r.hi, d.U_r.lo, d.U_r.hi, ref.x, ref.u)
             self.tr.publish(keys.telemetry(self.run_id, "design", aid), codec.encode(info))
@@ -184,33 +180,30 @@ class CoordinatorNode(NodeBase):
         if src is not None:
             s.acked[src] += 1
         u_a = obs.u_a if self.adapt else np.zeros_like(obs.u_a)
-        self._serve(aid, s, step, obs.x, u_a, predicted=False, arrival=arrival, t_in=t_in)
+        self._serve(aid, s, joined, step, obs.x, u_a, predicted=False, arrival=arrival, t_in=t_in)
 
-    def _serve(self, aid: str, s: _Served, step: int, x: np.ndarray, u_a: np.ndarray, *, predicted: bool,
-               arrival: float | None, t_in: float) -> None:
+    def _serve(self, aid: str, s: _Served, joined: Joined, step: int, x: np.ndarray, u_a: np.ndarray, *,
+               predicted: bool, arrival: float | None, t_in: float) -> None:
         s.last_step = step
         s.x_hat, s.u_a = np.asarray(x, float), np.asarray(u_a, float)
-        plan = s.ctrl.command(step, x, u_a)
+        plan = s.ctrl.command(joined, step, x, u_a)
         r = plan.result
+        if not r.ok:
+            s.mpc_failures += 1
         s.u_m = r.u_plan[0]
         cmd = Command(self.header(step), step, step, r.u_plan, r.x_plan, plan.x_ref, plan.u_ref, r.ok, r.solve_ms,
                       predicted)
         data = codec.encode(cmd)
         link = self.downlinks.get(aid)
-        k = keys.cmd(self.run_id, aid)
         if link is None:
-            self.tr.publish(k, data)
-        elif self.clock == "realtime":
-            link.send(data, step)
+            self.tr.publish(keys.cmd(self.run_id, aid), data)
         else:
-            now = step * self.exp.dt if arrival is None else max(step * self.exp.dt, arrival)
-            arrivals = link.fate(data, now, step)
-            self.tr.publish(k, codec.encode(Envelope(self.header(step), link.name, arrivals,
-                                                     data if arrivals.size else b"")))
-            from cmda.transport.emulated import link_telemetry
+            at = self.clock.tick_at(step)  # lockstep: sent when the observation (or its virtual arrival) is in
+            if link.send(data, step, at if arrival is None else max(at, arrival)):
+                from cmda.transport.emulated import link_telemetry
 
-            self.tr.publish(keys.telemetry(self.run_id, "link", f"{aid}-down"),
-                            codec.encode(link_telemetry(self.header(step), link)))
+                self.tr.publish(keys.telemetry(self.run_id, "link", f"{aid}-down"),
+                                codec.encode(link_telemetry(self.header(step), link)))
         step_ms = (time.perf_counter() - t_in) * 1e3
         s.steps.append(step)
         s.x_ref.append(plan.x_ref)
@@ -219,26 +212,30 @@ class CoordinatorNode(NodeBase):
         s.step_ms.append(step_ms)
         s.ok.append(r.ok)
         s.predicted.append(predicted)
-        active = sum(1 for v in self.served.values() if v.joined and not (v.done or v.lost))
-        tel = CoordinatorTelemetry(self.header(step), aid, r.solve_ms, step_ms, r.ok, predicted, s.ctrl.failures,
+        active = sum(1 for v in self.served.values() if v.joined is not None and not (v.done or v.lost))
+        tel = CoordinatorTelemetry(self.header(step), aid, r.solve_ms, step_ms, r.ok, predicted, s.mpc_failures,
                                    active)
         self.tr.publish(self._k_tel, codec.encode(tel))
 
     # ----------------------------------------------------------------- drivers
 
-    def _drain(self) -> None:
+    def poll(self) -> int:
+        """Handle what the inbox holds, without blocking; the number of messages handled."""
+        n = 0
         while True:
             try:
                 key, payload = self.inbox.get_nowait()
             except queue.Empty:
-                return
+                return n
             self.handle(key, payload)
+            n += 1
 
-    def run(self, stop: Any = None) -> None:
-        """Serve until every scenario agent has finished or disappeared (or ``stop`` is set)."""
+    def run(self, stop: Any = None, *, wake: float = 0.2) -> None:
+        """Serve until every scenario agent has finished or disappeared (or ``stop`` is set, looked at
+        every ``wake`` seconds)."""
         while not self.done and not (stop is not None and stop.is_set()):
             try:
-                key, payload = self.inbox.get(timeout=0.2)
+                key, payload = self.inbox.get(timeout=wake)
             except queue.Empty:
                 continue
             self.handle(key, payload)
@@ -256,7 +253,7 @@ class CoordinatorNode(NodeBase):
             out[f"{aid}/step_ms"] = np.asarray(s.step_ms, dtype=float)
             out[f"{aid}/ok"] = np.asarray(s.ok, dtype=bool)
             out[f"{aid}/predicted"] = np.asarray(s.predicted, dtype=bool)
-            ref = s.ctrl.ref
+            ref = s.joined.ref if s.joined is not None else None
             out[f"{aid}/gov_x"] = ref.x if ref is not None else np.zeros((0, d))
             out[f"{aid}/gov_u"] = ref.u if ref is not None else np.zeros((0, m))
         return out
@@ -265,11 +262,11 @@ class CoordinatorNode(NodeBase):
         agents = {}
         for aid, s in self.served.items():
             d = s.ctrl.design
-            agents[aid] = {"joined": s.joined, "done": s.done, "lost": s.lost,
-                           "mpc_failures": s.ctrl.failures, "observations_missed": s.observations_missed,
+            agents[aid] = {"joined": s.joined is not None, "done": s.done, "lost": s.lost,
+                           "mpc_failures": s.mpc_failures, "observations_missed": s.observations_missed,
                            "acknowledged": dict(s.acked),
                            "solve_ms": percentiles(s.solve_ms), "step_ms": percentiles(s.step_ms),
-                           "governor_ms": s.ctrl.ref.solve_ms if s.ctrl.ref is not None else None,
+                           "governor_ms": s.joined.ref.solve_ms if s.joined is not None else None,
                            "X_r": [d.X_r.lo.tolist(), d.X_r.hi.tolist()], "U_r": [d.U_r.lo.tolist(), d.U_r.hi.tolist()],
                            "ua_max": d.ua_max, "w_prime": d.w_prime}
         all_solve = [v for s in self.served.values() for v in s.solve_ms]

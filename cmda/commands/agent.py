@@ -35,6 +35,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from agent.node import AgentNode
+    from cmda.node.clock import make_clock
     from cmda.transport.emulated import agent_uplink
     from cmda.wire import keys
 
@@ -43,6 +44,10 @@ def run(args: argparse.Namespace) -> int:
     ids = [a.id for a in exp.agents]
     if args.id not in ids:
         raise CliError(f"--id: expected one of {ids}, got {args.id!r}")
+    try:
+        clock = make_clock(args.clock, exp.dt, exp.runtime.deadline, args.time_scale)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
     rid = run_id(args.run_id or exp.name)
     stop = stop_event()
     tr = open_zenoh(f"agent-{args.id}", args, listen_default=None)
@@ -51,8 +56,8 @@ def run(args: argparse.Namespace) -> int:
             uplink = agent_uplink(exp, args.id, args.replay_links)
         except FileNotFoundError as exc:
             raise CliError(str(exc)) from None
-        node = AgentNode(exp, args.id, tr, rid, adapt=not args.no_adapt, steps=args.steps, clock=args.clock,
-                         time_scale=args.time_scale, uplink=uplink, state_file=args.state_file)
+        node = AgentNode(exp, args.id, tr, rid, clock=clock, adapt=not args.no_adapt, steps=args.steps,
+                         uplink=uplink, state_file=args.state_file)
         try:
             if node.resume():
                 print(f"agent {args.id}: resumed at step {node.resumed_from} (learned weights restored)", flush=True)
@@ -68,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
             seen.wait(0.1)
         if stop.is_set():
             return ExitCode.INTERRUPTED
-        runner = threading.Thread(target=node.run, daemon=True)
+        runner = threading.Thread(target=node.run, args=(stop,), daemon=True)
         runner.start()
         while runner.is_alive() and not stop.is_set():
             runner.join(0.1)

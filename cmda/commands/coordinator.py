@@ -28,6 +28,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from cmda.node.clock import make_clock
     from cmda.transport.emulated import coordinator_downlinks
     from coordinator.node import CoordinatorNode
 
@@ -42,7 +43,8 @@ def run(args: argparse.Namespace) -> int:
             downlinks = coordinator_downlinks(exp, args.replay_links)
         except FileNotFoundError as exc:
             raise CliError(str(exc)) from None
-        node = CoordinatorNode(exp, tr, rid, adapt=not args.no_adapt, downlinks=downlinks, clock=args.clock)
+        node = CoordinatorNode(exp, tr, rid, clock=make_clock(args.clock, exp.dt, exp.runtime.deadline),
+                               adapt=not args.no_adapt, downlinks=downlinks)
         print(f"coordinator: run {rid}, serving {[a.id for a in exp.agents]}", flush=True)
         node.run(stop)
         if args.record_dir:

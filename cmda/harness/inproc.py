@@ -29,6 +29,9 @@ def run_inproc(exp: Experiment, run_id: str, *, adapt: bool = True, steps: int |
                observer: Callable[[str, bytes], None] | None = None,
                progress: Callable[[int], None] | None = None, replay_links: Path | None = None,
                designs: Mapping[str, AgentDesign] | None = None) -> InprocRun:
+    """Lockstep on one bus: deliver one message, let every node handle what it was given (``poll``),
+    until nothing is left to deliver. One message at a time keeps the order of the bus the order in
+    which the nodes act, so a run is reproducible bit for bit."""
     bus = InprocBus()
     if observer is not None:
         InprocTransport(bus, "observer").subscribe(keys.all_telemetry(run_id), observer)
@@ -40,14 +43,16 @@ def run_inproc(exp: Experiment, run_id: str, *, adapt: bool = True, steps: int |
                         uplink=agent_uplink(exp, a.id, replay_links)) for a in exp.agents]
     for a in agents:
         a.start()
+    nodes: list[CoordinatorNode | AgentNode] = [coord, *agents]
     last = -1
     while True:
-        n = bus.pump(limit=64)
-        coord._drain()
+        n = bus.pump(limit=1)
+        for node in nodes:
+            n += node.poll()
         if coord.failed:
             raise RunFailed(coord.failed)
         if progress is not None:
-            done_steps = min(a.state.step for a in agents)
+            done_steps = min(a.engine.step for a in agents)
             if done_steps != last:
                 progress(done_steps)
                 last = done_steps

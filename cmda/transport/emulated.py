@@ -3,15 +3,17 @@
 The emulation sits in the *sending* node (egress, as netem does): the coordinator owns the
 downlinks ``<agent>/down``, each agent its uplink ``<agent>/up``. Both draw from streams
 spawned from ``(seed, link name)``, so a given seed gives every message the same fate
-in-process and across processes.
+in-process and across processes. Which sender a node gets is its clock's choice
+(:meth:`cmda.node.clock.Clock.link_sender`); both have one interface,
+``send(data, step, at) -> bool``, ``finish(at)``, ``counters()``:
 
-* :class:`LockstepSender` (``--clock lockstep``): virtual time ``t = step * dt``. The fate of
-  each message is decided at send time and an :class:`cmda.messages.Envelope` carrying the
-  virtual arrival times of the surviving copies is *always* published, so that the receiver
-  can advance deterministically; the receiver holds the payload until its virtual clock
-  reaches the arrival time, and gets nothing but the fact of the step for a lost message.
-* :class:`RealtimeSender` (``--clock realtime``): wall-clock time since the node started; a
-  dispatcher thread publishes each surviving copy when it is due; lost copies are never sent.
+* :class:`LockstepSender` (virtual time ``t = step * dt``): the fate of each message is
+  decided at send time and an :class:`cmda.wire.messages.Envelope` carrying the virtual arrival
+  times of the surviving copies is *always* published, so that the receiver can advance
+  deterministically; the receiver holds the payload until its virtual clock reaches the
+  arrival time, and gets nothing but the fact of the step for a lost message.
+* :class:`RealtimeSender` (monotonic time since the node started): a dispatcher thread
+  publishes each surviving copy when it is due; lost copies are never sent.
 """
 
 from __future__ import annotations
@@ -22,11 +24,13 @@ from typing import Callable
 
 import numpy as np
 
-from cmda.wire.messages import LinkTelemetry
+from cmda.wire import codec
+from cmda.wire.messages import Envelope, Header, LinkTelemetry
 from netem.link import Link
 from netem.trace import ReplayLink, save_trace
 
 Publish = Callable[[bytes], None]
+MakeHeader = Callable[[int], Header]
 
 
 def link_telemetry(header, sender):
@@ -77,8 +81,10 @@ def save_traces(directory, senders) -> None:
 
 
 class LockstepSender:
-    def __init__(self, link: Link):
-        self.link = link
+    """Virtual time: the fate is decided at send time and an Envelope is always published."""
+
+    def __init__(self, link: Link, publish: Publish, header: MakeHeader):
+        self.link, self.publish, self.header = link, publish, header
         self._last_now = 0.0
 
     @property
@@ -95,18 +101,27 @@ class LockstepSender:
         self.link.poll(now)  # virtual-time bookkeeping: copies due by now count as delivered
         return np.asarray(times, dtype=float)
 
-    def finish(self, now: float) -> None:
-        """At the end of the run: copies due by ``now`` are delivered, the rest stay in flight."""
-        self.link.poll(max(now, self._last_now))
+    def send(self, data: bytes, step: int, at: float) -> bool:
+        """Decide the fate of ``data`` sent at virtual time ``at`` and publish its Envelope; True: the
+        link's counters already hold this message's fate."""
+        arrivals = self.fate(data, at, step)
+        self.publish(codec.encode(Envelope(self.header(step), self.name, arrivals, data if arrivals.size else b"")))
+        return True
+
+    def finish(self, at: float) -> None:
+        """At the end of the run: copies due by ``at`` are delivered, the rest stay in flight."""
+        self.link.poll(max(at, self._last_now))
 
     def counters(self) -> dict:
         return self.link.counters()
 
 
 class RealtimeSender:
-    def __init__(self, link: Link, publish: Publish):
-        self.link, self.publish = link, publish
-        self.t0 = time.perf_counter()
+    """Monotonic time: a dispatcher thread publishes each surviving copy when it is due."""
+
+    def __init__(self, link: Link, publish: Publish, monotonic: Callable[[], float] = time.perf_counter):
+        self.link, self.publish, self._monotonic = link, publish, monotonic
+        self.t0 = monotonic()
         self._cv = threading.Condition()
         self._stop = False
         self._thread = threading.Thread(target=self._loop, name=f"netem-{link.name}", daemon=True)
@@ -117,12 +132,15 @@ class RealtimeSender:
         return self.link.name
 
     def now(self) -> float:
-        return time.perf_counter() - self.t0
+        return self._monotonic() - self.t0
 
-    def send(self, data: bytes, step: int) -> None:
+    def send(self, data: bytes, step: int, at: float | None = None) -> bool:
+        """Hand ``data`` to the link at the sender's own monotonic time (``at`` is not used); False: the
+        fate is decided later, by the dispatcher."""
         with self._cv:
             self.link.send(data, self.now(), size=len(data), step=step)
             self._cv.notify()
+        return False
 
     def _loop(self) -> None:
         while True:
@@ -137,7 +155,7 @@ class RealtimeSender:
             for d in ready:
                 self.publish(d.payload)  # outside the lock: publishing may block briefly
 
-    def finish(self, now: float | None = None) -> None:
+    def finish(self, at: float | None = None) -> None:
         with self._cv:
             self._stop = True
             self._cv.notify()

@@ -37,10 +37,8 @@ class _Base:
         self.model, self.ref, self.N = model, ref, N
         self.Q, self.R, self.Qf, self.beta, self.U = Q, R, beta * Qf, beta, U
         self.prev: MpcResult | None = None
-        self.failures = 0
 
     def _fallback(self, status: str, ms: float, x: np.ndarray, u_a: np.ndarray) -> MpcResult:
-        self.failures += 1
         if self.prev is not None:
             up, xp = shift_plan(self.prev.u_plan, self.prev.x_plan, self.ref.u_e, self.ref.x_e)
         else:

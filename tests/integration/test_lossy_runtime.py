@@ -96,8 +96,8 @@ def test_observation_policies_predict_and_hold():
         assert sum(served.predicted) == served.observations_missed  # every lost observation was bridged
         acked = run.coordinator.counters()["agents"]["a1"]["acknowledged"]
         assert acked["fresh"] > 0 and acked["fallback"] == 0  # lossless downlink: every command arrived
-        out[policy] = np.array(run.agents[0].rec["x"])
+        out[policy] = run.agents[0].arrays()["x"]
         a = run.agents[0]
-        assert all(a.spec.X.contains(x) for x in a.rec["x"])
+        assert all(a.spec.X.contains(x) for x in out[policy])
     # the coordinator solved on different states, so the closed loops differ
     assert np.max(np.abs(out["predict"] - out["hold"])) > 1e-6

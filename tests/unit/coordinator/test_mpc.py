@@ -142,7 +142,7 @@ def test_linear_failed_solve_without_previous_plan_gives_equilibrium_plan(wr):
     mpc = MPC.LinearTrackingMPC(model, ref, N_MPC, Q_WR, R_WR, P, 1.0, U_WR, max_iter=1)
     x, u_a = np.array([-10.0, 6.0]), np.array([59.5])
     res = mpc.solve(x, 0, u_a)
-    assert not res.ok and mpc.failures == 1
+    assert not res.ok
     np.testing.assert_array_equal(res.u_plan, np.tile(np.clip(ref.u_e, U_WR.lo - u_a, U_WR.hi - u_a), (N_MPC, 1)))
     np.testing.assert_array_equal(res.x_plan, np.tile(x, (N_MPC + 1, 1)))
 
@@ -161,18 +161,18 @@ def test_linear_failed_solve_falls_back_to_shifted_previous_plan(wr, monkeypatch
     mpc = MPC.LinearTrackingMPC(model, ref, N_MPC, Q_WR, R_WR, P, 1.0, U_WR)
     x = np.array([-10.0, 6.0])
     good = mpc.solve(x, 0, np.zeros(1))
-    assert good.ok and mpc.failures == 0
+    assert good.ok
     monkeypatch.setattr(mpc._solver, "solve", lambda *a, **k: _FailedOsqp())
     u_a = np.array([1.0])
     bad = mpc.solve(good.x_plan[1], 1, u_a)
-    assert not bad.ok and mpc.failures == 1
+    assert not bad.ok
     assert "forced" in bad.status
     np.testing.assert_allclose(bad.u_plan[:-1], good.u_plan[1:])
     np.testing.assert_allclose(bad.u_plan[-1], ref.u_e)
     np.testing.assert_allclose(bad.x_plan[:-1], good.x_plan[1:])
     np.testing.assert_allclose(bad.x_plan[-1], ref.x_e)
     bad2 = mpc.solve(bad.x_plan[1], 2, u_a)  # a second failure shifts again
-    assert not bad2.ok and mpc.failures == 2
+    assert not bad2.ok
     np.testing.assert_allclose(bad2.u_plan[:-2], good.u_plan[2:])
 
 
@@ -250,7 +250,7 @@ def test_nonlinear_failed_first_solve(cstr):
                                    max_iter=1)
     u_a = np.array([1.5])
     res = mpc.solve(CSTR_X0, 0, u_a)
-    assert not res.ok and mpc.failures == 1
+    assert not res.ok
     np.testing.assert_allclose(res.u_plan, np.tile(np.clip(CSTR_UE, CSTR_U.lo - u_a, CSTR_U.hi - u_a), (20, 1)))
     np.testing.assert_allclose(res.x_plan, np.tile(CSTR_X0, (21, 1)))
 
@@ -273,16 +273,16 @@ def test_nonlinear_failed_solve_falls_back_to_shifted_previous_plan(cstr, monkey
     N = 20
     mpc = MPC.NonlinearTrackingMPC(model, ref, N, 0.5 * np.eye(2), 0.5 * np.eye(1), 1e5 * np.eye(2), 1.0, CSTR_U)
     good = mpc.solve(CSTR_X0, 0, np.zeros(1))
-    assert good.ok and mpc.failures == 0
+    assert good.ok
     monkeypatch.setattr(mpc, "_S", _FailingSolver(mpc._S))
     bad = mpc.solve(good.x_plan[1], 1, np.zeros(1))
-    assert not bad.ok and mpc.failures == 1 and "forced" in bad.status
+    assert not bad.ok and "forced" in bad.status
     np.testing.assert_allclose(bad.u_plan, np.vstack([good.u_plan[1:], CSTR_UE[None]]))
     np.testing.assert_allclose(bad.x_plan, np.vstack([good.x_plan[1:], CSTR_XE[None]]))
-    # recovery: the next successful solve is ok again and does not reset the failure count
+    # recovery: the next successful solve is ok again (failures are counted by the caller, from ok)
     monkeypatch.setattr(mpc, "_S", mpc._S.inner)
     again = mpc.solve(bad.x_plan[1], 2, np.zeros(1))
-    assert again.ok and mpc.failures == 1
+    assert again.ok
     check_plan(model, again, bad.x_plan[1], CSTR_U, np.zeros(1), N)
 
 
