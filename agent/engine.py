@@ -92,14 +92,14 @@ class AgentEngine:
 
     # ----------------------------------------------------------------- restarts
 
-    def restore(self, step_: int, x: np.ndarray, K: np.ndarray, last_u_m: np.ndarray) -> None:
+    def restore(self, step: int, x: np.ndarray, K: np.ndarray, last_u_m: np.ndarray) -> None:
         """Continue from ``(step, x, K)`` of an earlier incarnation (raises ValueError on a shape mismatch)."""
         if K.shape != self.state.K.shape or x.shape != self.state.x.shape:
             raise ValueError(f"expected K {self.state.K.shape} and x {self.state.x.shape}, "
                              f"got K {K.shape} and x {x.shape}")
-        self.state = AgentState(int(step_), x, K)
+        self.state = AgentState(int(step), x, K)
         self.last_u_m = last_u_m
-        self.resumed_from = int(step_)
+        self.resumed_from = int(step)
 
     def snapshot(self) -> dict[str, Any]:
         """What a restart needs: ``restore(**snapshot())``-compatible keys ``step, x, K, last_u_m``."""
@@ -139,9 +139,9 @@ class AgentEngine:
         for _, _, cmd in due:
             self.offer(cmd, received_at=received_at)
 
-    def has_plan_for(self, step_: int) -> bool:
-        """The plan held starts at ``step_`` (its command arrived)."""
-        return self.plan is not None and self.plan.start_step == step_
+    def has_plan_for(self, t: int) -> bool:
+        """The plan held starts at step ``t`` (its command arrived)."""
+        return self.plan is not None and self.plan.start_step == t
 
     # ----------------------------------------------------------------- step
 

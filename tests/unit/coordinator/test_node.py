@@ -1,0 +1,194 @@
+"""The coordinator node over the in-process transport, driven by ``poll()`` (and ``run(stop)``)."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cmda.scenario.load import load_experiment
+from cmda.transport.inproc import InprocBus, InprocTransport
+from cmda.wire import codec, keys
+from cmda.wire.messages import (
+    PROTOCOL_VERSION,
+    Command,
+    CoordinatorTelemetry,
+    DesignInfo,
+    Envelope,
+    Event,
+    Header,
+    Observation,
+)
+from coordinator.controller import AgentController, Joined
+from coordinator.design import design_all
+from coordinator.node import CoordinatorNode
+
+ROOT = Path(__file__).resolve().parents[3]
+RUN = "t-coord"
+
+
+@pytest.fixture(scope="module")
+def exp():
+    return load_experiment(str(ROOT / "scenarios" / "wingrock.yaml"))
+
+
+@pytest.fixture(scope="module")
+def designs(exp):
+    return design_all(exp)
+
+
+class FakeAgent:
+    """An agent's end of the bus: publishes observations, keeps the commands it is sent."""
+
+    def __init__(self, bus: InprocBus, exp, aid: str):
+        self.tr, self.aid, self.exp = InprocTransport(bus, aid), aid, exp
+        self.seq = 0
+        self.got: list[object] = []
+        self.tr.subscribe(keys.cmd(RUN, aid), lambda k, p: self.got.append(codec.decode(p)))
+
+    def observe(self, step: int, x: np.ndarray | None = None, *, final: bool = False) -> None:
+        self.seq += 1
+        spec = self.exp.agent(self.aid)
+        m = spec.model.m
+        obs = Observation(Header(PROTOCOL_VERSION, RUN, self.aid, self.seq, step, 0.0),
+                          spec.x0 if x is None else x, np.zeros(m), -1, -1, np.zeros(m), -1, final)
+        self.tr.publish(keys.obs(RUN, self.aid), codec.encode(obs))
+
+    def commands(self) -> list[Command]:
+        return [m for m in self.got if isinstance(m, Command)]
+
+
+class Setup:
+    def __init__(self, exp, designs, **kw):
+        self.bus = InprocBus()
+        self.tel: list[object] = []
+        spy = InprocTransport(self.bus, "spy")
+        spy.subscribe(keys.all_telemetry(RUN), lambda k, p: self.tel.append(codec.decode(p)))
+        self.coord = CoordinatorNode(exp, InprocTransport(self.bus, "coordinator"), RUN, designs=designs, **kw)
+        self.agents = {a.id: FakeAgent(self.bus, exp, a.id) for a in exp.agents}
+
+    def step(self) -> int:
+        """Deliver what is queued, let the coordinator handle it, deliver its answers."""
+        self.bus.pump()
+        n = self.coord.poll()
+        self.bus.pump()
+        return n
+
+    def of(self, cls):
+        return [m for m in self.tel if isinstance(m, cls)]
+
+
+def test_serves_an_observation_with_a_command(exp, designs):
+    s = Setup(exp, designs)
+    assert s.step() == 0  # nothing to do
+    a1 = s.agents["a1"]
+    a1.observe(0)
+    assert s.step() == 1
+    (cmd,) = a1.commands()
+    N, m = exp.agent("a1").mpc.horizon, exp.agent("a1").model.m
+    assert cmd.start_step == 0 and cmd.u_plan.shape == (N, m) and cmd.ok and not cmd.predicted
+    assert len(s.of(DesignInfo)) == 1 and s.of(CoordinatorTelemetry)[-1].failures == 0
+    a1.observe(0)  # a duplicate: ignored
+    assert s.step() == 1 and len(a1.commands()) == 1
+    a1.observe(1, cmd.x_plan[1])
+    s.step()
+    assert [c.start_step for c in a1.commands()] == [0, 1]
+    c = s.coord.counters()["agents"]["a1"]
+    assert c["joined"] and c["mpc_failures"] == 0 and c["governor_ms"] is not None
+    assert not s.coord.counters()["agents"]["a2"]["joined"]
+    arr = s.coord.arrays()
+    assert list(arr["a1/steps"]) == [0, 1] and arr["a2/steps"].size == 0 and arr["a2/gov_x"].shape[0] == 0
+
+
+class _FailedOsqp:
+    class info:  # noqa: N801 - mimics the OSQP result structure
+        status = "primal infeasible (forced)"
+        status_val = -3
+        iter = 0
+
+    x = None
+
+
+def test_mpc_failures_are_counted_once_from_ok(exp, designs):
+    s = Setup(exp, designs)
+    a1 = s.agents["a1"]
+    a1.observe(0)
+    s.step()
+    joined = s.coord.served["a1"].joined
+    assert isinstance(joined, Joined)
+    real = joined.mpc._solver.solve
+    joined.mpc._solver.solve = lambda *a, **k: _FailedOsqp()
+    a1.observe(1)
+    a1.observe(2)
+    s.step()
+    joined.mpc._solver.solve = real
+    a1.observe(3)
+    s.step()
+    assert [c.ok for c in a1.commands()] == [True, False, False, True]
+    assert s.coord.counters()["agents"]["a1"]["mpc_failures"] == 2
+    assert [t.failures for t in s.of(CoordinatorTelemetry)] == [0, 1, 2, 2]
+    assert not hasattr(joined.mpc, "failures") and not hasattr(s.coord.served["a1"].ctrl, "failures")
+
+
+def test_join_returns_a_value_and_command_needs_it(exp, designs):
+    ctrl = AgentController(designs["a1"])
+    joined = ctrl.join(exp.agent("a1").x0)
+    assert isinstance(joined, Joined) and joined.ref.x.shape[1] == 2
+    plan = ctrl.command(joined, 0, exp.agent("a1").x0, np.zeros(1))
+    assert plan.result.ok
+    np.testing.assert_array_equal(plan.x_ref, joined.ref.x_at(0))
+    with pytest.raises(TypeError):
+        ctrl.command(0, exp.agent("a1").x0, np.zeros(1))  # type: ignore[call-arg]
+
+
+def test_liveliness_and_done(exp, designs):
+    s = Setup(exp, designs)
+    a1, a2 = s.agents["a1"], s.agents["a2"]
+    a1.tr.declare_token(keys.alive(RUN, "agent", "a1"))
+    a1.observe(0)
+    s.step()
+    a1.tr.close()  # a1's token goes away
+    s.step()
+    assert s.coord.served["a1"].lost and not s.coord.done
+    assert any("agent a1 disappeared" in e.text for e in s.of(Event))
+    a2.observe(0)
+    s.step()
+    a2.observe(1, final=True)
+    s.step()
+    assert s.coord.done  # a1 lost, a2 finished
+
+
+def test_lockstep_downlink_envelopes_and_link_telemetry(exp, designs):
+    from netem import DelayConfig, Link, LinkConfig
+
+    links = {a.id: Link(LinkConfig(clock="step", delay=DelayConfig(base=0.01)), 0, f"{a.id}/down") for a in exp.agents}
+    s = Setup(exp, designs, downlinks=links)
+    a1 = s.agents["a1"]
+    a1.observe(0)
+    s.step()
+    (env,) = [m for m in a1.got if isinstance(m, Envelope)]
+    np.testing.assert_allclose(env.deliver_at, [0.01])  # sent at tick_at(0) = 0, 10 ms on the link
+    assert isinstance(codec.decode(env.payload), Command)
+    assert any(getattr(m, "link", None) == "a1/down" for m in s.tel)
+
+
+@pytest.mark.timeout(30)
+def test_run_serves_until_stopped(exp, designs):
+    s = Setup(exp, designs)
+    stop = threading.Event()
+    th = threading.Thread(target=s.coord.run, args=(stop,), kwargs={"wake": 0.01}, daemon=True)
+    th.start()
+    try:
+        s.agents["a1"].observe(0)
+        s.bus.pump()  # enqueue into the coordinator's inbox; its thread serves it
+        for _ in range(1000):
+            if s.coord.served["a1"].steps:
+                break
+            threading.Event().wait(0.01)
+        assert s.coord.served["a1"].steps == [0]
+    finally:
+        stop.set()
+        th.join(5.0)
+    assert not th.is_alive()
