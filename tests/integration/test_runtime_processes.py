@@ -325,7 +325,8 @@ def test_bad_messages_are_dropped_and_counted(spawn, tmp_path, run_id, endpoint,
     assert n_coord > 0 and n_a1 > 0 and n_a2 == 0
     assert n_a1 >= len(_bad_commands(run_id, 0))  # the first burst, queued before the run, all counted
     assert n_coord <= sent["obs"] and n_a1 <= sent["cmd"]
-    assert any("dropped an undecodable message" in e["text"] for e in meta["agent-a1"]["events"])
+    assert any("dropped a message (undecodable" in e["text"] for e in meta["agent-a1"]["events"])
+    assert meta["agent-a1"]["rejected"].get("undecodable", 0) > 0  # counted per reason
     assert all(meta["coordinator"]["agents"][a]["done"] for a in AGENTS)
     assert meta["agent-a1"]["steps"] == steps
     diff = max_abs_diff(traj_from_records(rec), inproc_trajectories(steps))
