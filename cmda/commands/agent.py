@@ -10,7 +10,9 @@ from pathlib import Path
 from cmda.commands.base import (
     CliError,
     ExitCode,
+    add_await_dashboard,
     add_zenoh_arguments,
+    await_dashboard,
     load_experiment,
     open_zenoh,
     positive_steps,
@@ -31,6 +33,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--wait", type=float, default=120.0, help="seconds to wait for the coordinator")
     p.add_argument("--state-file", metavar="FILE.npz",
                    help="persist (step, x, K) after every step and resume from it after a restart")
+    add_await_dashboard(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -71,6 +74,9 @@ def run(args: argparse.Namespace) -> int:
             if time.monotonic() > t_end:
                 raise CliError(f"agent {args.id}: no coordinator for run {rid!r} within {args.wait:g} s")
             seen.wait(0.1)
+        # its first telemetry (AgentInfo) goes out at start: let a dashboard's subscription reach us first
+        await_dashboard(tr, keys.telemetry(rid, "agent_info", args.id), args.await_dashboard, f"agent {args.id}",
+                        stop)
         if stop.is_set():
             return ExitCode.INTERRUPTED
         runner = threading.Thread(target=node.run, args=(stop,), daemon=True)

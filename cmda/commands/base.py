@@ -77,6 +77,39 @@ def add_zenoh_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--replay-links", metavar="DIR", help="replay the link traces recorded in DIR (a run's nodes/)")
 
 
+def add_await_dashboard(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--await-dashboard", type=float, default=0.0, metavar="S",
+                   help="before the first telemetry, wait up to S seconds until a telemetry subscriber "
+                        "(a dashboard) matches, then warn and go on (default 0: do not wait)")
+
+
+def await_dashboard(tr: Any, key: str, seconds: float, who: str, stop: threading.Event,
+                    give_up: Any = None) -> None:
+    """``--await-dashboard``: wait until a subscriber matches ``key``, at most ``seconds`` (or until
+    ``stop`` is set, or ``give_up()`` is true); say how it went."""
+    if seconds <= 0:
+        return
+    import time
+
+    t0 = time.monotonic()
+    t_end = t0 + seconds
+    while True:
+        if tr.wait_matched(key, min(0.1, max(0.0, t_end - time.monotonic())), stop):
+            print(f"{who}: a telemetry subscriber (dashboard) matched after {time.monotonic() - t0:.2f} s",
+                  flush=True)
+            return
+        if stop.is_set():
+            return
+        if give_up is not None and give_up():
+            print(f"{who}: warning: an agent arrived before any telemetry subscriber (dashboard) matched {key}; "
+                  f"serving it (a dashboard that attaches later misses the start)", flush=True)
+            return
+        if time.monotonic() >= t_end:
+            print(f"{who}: warning: no telemetry subscriber (dashboard) matched {key} within {seconds:g} s; "
+                  f"going on (a dashboard that attaches later misses the start)", flush=True)
+            return
+
+
 def open_zenoh(name: str, args: argparse.Namespace, *, listen_default: list[str] | None) -> Any:
     """A Zenoh transport from the node flags; a session that cannot open is one line for the user."""
     from cmda.transport.zenoh import ZenohTransport

@@ -10,7 +10,9 @@ from cmda.commands.base import (
     DEFAULT_ENDPOINT,
     CliError,
     ExitCode,
+    add_await_dashboard,
     add_zenoh_arguments,
+    await_dashboard,
     load_experiment,
     open_zenoh,
     run_id,
@@ -25,11 +27,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-adapt", action="store_true")
     p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep",
                    help="the agents' clock (decides how emulated links deliver)")
+    add_await_dashboard(p)
 
 
 def run(args: argparse.Namespace) -> int:
     from cmda.node.clock import make_clock
     from cmda.transport.emulated import coordinator_downlinks
+    from cmda.wire import keys
     from coordinator.node import CoordinatorNode
 
     exp = load_experiment(args.scenario, args.seed)
@@ -46,6 +50,9 @@ def run(args: argparse.Namespace) -> int:
         node = CoordinatorNode(exp, tr, rid, clock=make_clock(args.clock, exp.dt, exp.runtime.deadline),
                                adapt=not args.no_adapt, downlinks=downlinks)
         print(f"coordinator: run {rid}, serving {[a.id for a in exp.agents]}", flush=True)
+        # before its first telemetry, but never while an agent waits (anything in the inbox: an agent is here)
+        await_dashboard(tr, keys.telemetry(rid, "coordinator", keys.COORDINATOR), args.await_dashboard,
+                        "coordinator", stop, give_up=lambda: not node.inbox.empty())
         node.run(stop)
         if args.record_dir:
             node.save(Path(args.record_dir))

@@ -1,14 +1,23 @@
-"""``cmda dashboard --run-id ID``: attach the Rerun dashboard to a running deployment over Zenoh."""
+"""``cmda dashboard --run-id ID``: attach the Rerun dashboard to a running deployment over Zenoh.
+
+Once subscribed it declares the liveliness token ``cmda/<run>/alive/dashboard/<id>`` (the launcher
+waits for it before starting the agents), then waits (bounded by ``--wait-link``) until its session
+has a link, and only then says ``ready``: a subscription reaches the publishers over a link, so a
+dashboard without one receives nothing. On SIGINT/SIGTERM it drains, closes the recording and
+reports per agent what it received (``--summary-file`` also writes that as JSON).
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import secrets
 import signal
 import threading
 import time
 
-from cmda.commands.base import CliError, ExitCode, open_zenoh
+from cmda.commands.base import CliError, ExitCode, open_zenoh, run_id
 
 MODES = ("save", "serve", "spawn", "none")
 
@@ -28,12 +37,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--grpc-port", type=int, help="serve/spawn: gRPC port (default: a free one / 9876)")
     p.add_argument("--web-port", type=int, help="serve: web viewer port (default: a free one)")
     p.add_argument("--flush-every", type=int, default=256, help="rows buffered per entity before send_columns")
-    p.add_argument("--ready-file", help=argparse.SUPPRESS)  # created once subscribed (for the launcher)
+    p.add_argument("--wait-link", type=float, default=15.0, metavar="S",
+                   help="with --connect: wait up to S seconds for a Zenoh link before saying ready (then warn)")
+    p.add_argument("--summary-file", metavar="FILE.json", help="write the closing report (per agent) as JSON")
+    p.add_argument("--ready-file", help=argparse.SUPPRESS)  # created once ready (for the launcher)
 
 
 def run(args: argparse.Namespace) -> int:
     from cmda.dashboard.app import Dashboard, run_dashboard
+    from cmda.dashboard.coverage import describe
+    from cmda.wire import keys
 
+    rid = run_id(args.run_id)
+    if rid != args.run_id:
+        raise CliError(f"--run-id: expected 1-64 characters of [A-Za-z0-9_-], got {args.run_id!r}")
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: object) -> None:
@@ -49,24 +66,45 @@ def run(args: argparse.Namespace) -> int:
             signal.signal(s, h)
         raise
     t0 = time.monotonic()
+    node = f"{os.getpid()}-{secrets.token_hex(3)}"  # unique across machines
 
     def ready(d: Dashboard) -> None:
+        # subscribed is not enough: the subscription only reaches the publishers once a link exists
+        if args.connect:
+            t_end = time.monotonic() + args.wait_link
+            while not transport.linked() and not stop.is_set() and time.monotonic() < t_end:
+                time.sleep(0.01)
+            if not transport.linked() and not stop.is_set():
+                print(f"dashboard: warning: no Zenoh link via {args.connect} after {args.wait_link:g} s; "
+                      f"still trying (nothing arrives until then)", flush=True)
         where = d.viewer_url or d.rrd_path or d.grpc_url or "nowhere (mode none)"
-        print(f"dashboard: ready run={args.run_id} mode={d.mode} -> {where}", flush=True)
+        print(f"dashboard: ready run={rid} mode={d.mode} -> {where}", flush=True)
         if args.ready_file:
             with open(args.ready_file, "w") as f:
                 f.write(f"{where}\n")
 
     try:
-        dash = run_dashboard(args.run_id, transport=transport, mode=args.viewer, rrd_path=args.out, stop=stop,
-                             on_ready=ready, grpc_port=args.grpc_port, web_port=args.web_port,
-                             flush_every=args.flush_every)
+        dash = run_dashboard(rid, transport=transport, mode=args.viewer, rrd_path=args.out, stop=stop,
+                             on_ready=ready, token=keys.alive(rid, "dashboard", node), grpc_port=args.grpc_port,
+                             web_port=args.web_port, flush_every=args.flush_every)
     finally:
         transport.close()
         for s, h in old.items():
             signal.signal(s, h)
+    summary = dash.summary()
     print(f"dashboard: stopped after {time.monotonic() - t0:.1f} s: received={dash.received} "
           f"dropped={dash.dropped} ignored={dash.ignored} overflow={dash.overflow} "
           f"samples={dash.samples} agents={dash.agents}" + (f" rrd={dash.rrd_path}" if dash.rrd_path else ""),
           flush=True)
+    if dash.rejected:
+        print(f"dashboard: dropped per reason: {dash.rejected} (last: {dash.last_error})", flush=True)
+    for a, s in summary["agents"].items():
+        print(f"dashboard: {describe(a, s)}", flush=True)
+    if not summary["agents"]:
+        print(f"dashboard: no telemetry of run {rid!r} arrived", flush=True)
+    if args.summary_file:
+        tmp = f"{args.summary_file}.tmp"
+        with open(tmp, "w") as f:
+            json.dump(summary, f, indent=1)
+        os.replace(tmp, args.summary_file)
     return ExitCode.OK

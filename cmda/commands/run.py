@@ -81,6 +81,8 @@ def _execute_mode(exp: Any, args: argparse.Namespace, work: Path, mode: str, des
         bar.n = total
         bar.refresh()
         bar.close()
+    for w in res.warnings:  # the recording asked for holds no data, or misses steps
+        print(f"cmda: warning: {mode}: {w}", file=sys.stderr, flush=True)
     return res
 
 

@@ -1,7 +1,11 @@
 """The live dashboard: an observer of a run's telemetry (docs/dashboard.md).
 
 A :class:`Dashboard` decodes telemetry samples (``cmda/<run>/tel/<kind>/<sender>``, see
-:mod:`cmda.wire.keys`) with :mod:`cmda.wire.codec`, maps them with a
+:mod:`cmda.wire.keys`) through :func:`cmda.wire.validate.accept` (the message type the key's kind
+carries, this run's id, and the sender the key names; other runs are ``ignored``, anything else
+that fails is ``dropped`` and counted per reason), accounts for them per agent
+(:class:`~cmda.dashboard.coverage.Coverage`: what arrived, and what a late dashboard missed), maps
+them with a
 :class:`~cmda.dashboard.mapping.TelemetryMapper` and sends what the mapping produces to a
 :class:`~cmda.dashboard.sinks.Recording`: a :class:`~cmda.dashboard.sinks.RerunRecording` for the
 modes ``save``, ``serve`` and ``spawn``, a :class:`~cmda.dashboard.sinks.NullRecording` for
@@ -26,9 +30,29 @@ from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
 from cmda.dashboard.blueprint import build_blueprint, series_style, text_document
+from cmda.dashboard.coverage import Coverage
 from cmda.dashboard.mapping import ColumnBatch, Document, Layout, LogLine, Output, SeriesStyle, TelemetryMapper
 from cmda.dashboard.sinks import MODES, NullRecording, Recording, RerunRecording
-from cmda.wire import codec, keys
+from cmda.wire import keys, validate
+from cmda.wire import messages as msg
+
+TELEMETRY = (msg.AgentTelemetry, msg.CoordinatorTelemetry, msg.LinkTelemetry, msg.AgentInfo, msg.DesignInfo,
+             msg.Event)
+# telemetry kind -> (the message type it carries, its sender: "key" = the key's last chunk, None = not checked)
+KINDS: dict[str, tuple[type, str | None]] = {
+    "agent": (msg.AgentTelemetry, "key"), "agent_info": (msg.AgentInfo, "key"), "event": (msg.Event, "key"),
+    "coordinator": (msg.CoordinatorTelemetry, keys.COORDINATOR), "design": (msg.DesignInfo, keys.COORDINATOR),
+    "link": (msg.LinkTelemetry, None),  # <agent>-up comes from the agent, <agent>-down from the coordinator
+}
+
+
+def _expectation(run_id: str, key: str) -> tuple[type | tuple[type, ...], str | None, bool]:
+    """(accepted types, sender, is a telemetry key of this run) for a sample on ``key``."""
+    parts = key.split("/")
+    if len(parts) == 5 and parts[0] == keys.ROOT and parts[2] == "tel" and parts[3] in KINDS:
+        typ, sender = KINDS[parts[3]]
+        return typ, (parts[4] if sender == "key" else sender), parts[1] == run_id
+    return TELEMETRY, None, False
 
 
 class Dashboard:
@@ -51,6 +75,8 @@ class Dashboard:
         self.dropped = 0           # undecodable (or inconsistent) samples, never raised
         self.overflow = 0          # run_dashboard: samples lost to a full inbox
         self.ignored = 0           # decodable but not for this dashboard (other run, not telemetry)
+        self.rejected: dict[str, int] = {}  # dropped samples per reason (validate.reason, or "invalid")
+        self.coverage = Coverage()  # per agent: what arrived (summary()), and what a late dashboard missed
         self.last_error: str | None = None
         self._last_flush = time.monotonic()
         self._closed = False
@@ -82,26 +108,43 @@ class Dashboard:
     def blueprints_sent(self) -> int:
         return self.recording.blueprints_sent
 
+    def summary(self) -> dict[str, Any]:
+        """The closing report as JSON data: the counters and, per agent, :meth:`Coverage.summary`."""
+        return {"run_id": self.run_id, "mode": self.mode, "rrd": self.rrd_path, "received": self.received,
+                "dropped": self.dropped, "rejected": dict(self.rejected), "ignored": self.ignored,
+                "overflow": self.overflow, "samples": dict(self.samples), "events": self.coverage.events,
+                "agents": self.coverage.summary()}
+
     def handle(self, key: str, payload: bytes) -> None:
         """Decode one telemetry sample and buffer/log it. Never raises (bad input -> ``dropped``)."""
         self.received += 1
         if self._closed:
             self.ignored += 1
             return
+        expect, sender, ours = _expectation(self.run_id, key)
         try:
-            m = codec.decode(payload)
-        except Exception as exc:  # noqa: BLE001 - DecodeError and anything a hostile payload triggers
-            self.dropped += 1
-            self.last_error = f"{key}: {exc}"
+            m = validate.accept(payload, expect=expect, run_id=self.run_id, sender=sender)
+        except validate.DecodeError as exc:
+            why = validate.reason(exc)
+            if why == "wrong-run" or (why == "wrong-type" and not ours):
+                self.ignored += 1  # another run's, or not telemetry at all
+            else:
+                self._drop(why, f"{key}: {exc}")
+            return
+        except Exception as exc:  # noqa: BLE001 - anything a hostile payload triggers
+            self._drop("undecodable", f"{key}: {type(exc).__name__}: {exc}")
             return
         try:
             if self.mapper.add(m):
+                notes = self.coverage.add(m)
                 self._emit(self.mapper.drain())
+                for note in notes:
+                    self._say(note.text.removeprefix("[dashboard] "))
+                    self.recording.log_event(note)
             else:
                 self.ignored += 1
         except Exception as exc:  # noqa: BLE001 - an observer must never take the caller down
-            self.dropped += 1
-            self.last_error = f"{key}: {type(exc).__name__}: {exc}"
+            self._drop("invalid", f"{key}: {type(exc).__name__}: {exc}")
             return
         if self.mapper.pending and time.monotonic() - self._last_flush > self.max_latency_s:
             self.flush()
@@ -141,6 +184,11 @@ class Dashboard:
         if not self.quiet:
             print(f"dashboard: {text}", file=sys.stderr, flush=True)
 
+    def _drop(self, reason: str, detail: str) -> None:
+        self.dropped += 1
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+        self.last_error = detail
+
     def _emit(self, items: Iterable[Output]) -> None:
         rec = self.recording
         for item in items:
@@ -163,12 +211,15 @@ class Dashboard:
 
 def run_dashboard(run_id: str, *, transport: Any, mode: str = "save", rrd_path: str | None = None,
                   stop: threading.Event, on_ready: Callable[[Dashboard], None] | None = None,
-                  queue_size: int = 200_000, **options: Any) -> Dashboard:
+                  token: str | None = None, queue_size: int = 200_000, **options: Any) -> Dashboard:
     """Attach a :class:`Dashboard` to ``transport`` until ``stop`` is set; returns it closed.
 
     The transport callback only enqueues (it runs on Zenoh's thread); decoding and logging
     happen on the calling thread. A full queue drops the sample and counts it in
-    ``dashboard.overflow``. ``options`` go to :class:`Dashboard`.
+    ``dashboard.overflow``. ``token``: a liveliness key declared right after the subscriber
+    (``keys.alive(run, "dashboard", id)``: the launcher waits for it before it starts the
+    agents, which then wait for their own publisher's matching status). ``options`` go to
+    :class:`Dashboard`.
     """
     dash = Dashboard(run_id, mode=mode, rrd_path=rrd_path, **options)
     inbox: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize=queue_size)
@@ -185,6 +236,8 @@ def run_dashboard(run_id: str, *, transport: Any, mode: str = "save", rrd_path: 
     handle = None
     try:
         handle = transport.subscribe(keys.all_telemetry(run_id), on_sample)
+        if token is not None:
+            transport.declare_token(token)
         if on_ready is not None:
             on_ready(dash)
         while not stop.is_set():

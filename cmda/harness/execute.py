@@ -2,7 +2,10 @@
 
 :func:`execute` drives the nodes (``inproc``: on one bus in this process; ``zenoh``: one
 process per node via :mod:`cmda.harness.launch`), then reads the node records and builds the
-trajectories and metrics. The caller owns the output folder and the terminal.
+trajectories and metrics. With a viewer, the dashboard's report (what it received per agent) is
+checked against the steps the nodes recorded (:func:`check_recording`): ``metrics["dashboard"]``,
+and warnings when the recording holds no data or misses steps. The caller owns the output
+folder and the terminal (it prints ``ModeResult.warnings``).
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ __all__ = ["ModeResult", "RunFailed", "execute", "replay_dir", "run_id_for"]
 class ModeResult:
     traj: dict[str, np.ndarray]
     metrics: dict[str, Any]
+    warnings: tuple[str, ...] = ()
 
 
 def run_id_for(exp: Experiment, mode: str) -> str:
@@ -48,6 +52,8 @@ def execute(exp: Experiment, scenario_path: Path, work: Path, *, mode: str, tran
     adapt = mode == "adaptive"
     nodes = work / "nodes"
     run_id = run_id_for(exp, mode)
+    dash_report: dict[str, Any] | None = None
+    no_report: str | None = None
     if transport == "inproc":
         observer = None
         dash = None
@@ -65,6 +71,8 @@ def execute(exp: Experiment, scenario_path: Path, work: Path, *, mode: str, tran
         finally:
             if dash is not None:
                 dash.close()
+        if dash is not None:
+            dash_report = dash.summary()
         save_nodes(run, nodes)
     else:
         from cmda.harness.launch import Launch, LaunchFailed
@@ -76,12 +84,53 @@ def execute(exp: Experiment, scenario_path: Path, work: Path, *, mode: str, tran
             launch.run([a.id for a in exp.agents], on_progress=poll, on_step=progress)
         except LaunchFailed as exc:
             raise RunFailed(f"run failed: {exc}") from None
+        dash_report, no_report = launch.dashboard_report()
     c_arr, c_meta, agents = report.load_nodes(nodes, exp)
     if c_meta.get("failed"):
         raise RunFailed(f"run failed: {c_meta['failed']}")
     traj = report.merge(exp, c_arr, agents)
     met = report.build_metrics(exp, mode, transport, clock, traj, c_meta, agents)
-    return ModeResult(traj, met)
+    warnings: tuple[str, ...] = ()
+    if viewer != "none":
+        met["dashboard"], warnings = check_recording(dash_report, no_report, traj, c_arr, [a.id for a in exp.agents])
+    return ModeResult(traj, met, warnings)
+
+
+def check_recording(dash: dict[str, Any] | None, no_report: str | None, traj: Mapping[str, np.ndarray],
+                    coord: Mapping[str, np.ndarray], agent_ids: list[str],
+                    rrd: str = "run.rrd") -> tuple[dict[str, Any], tuple[str, ...]]:
+    """Compare the dashboard's report with the steps the nodes recorded: (metrics entry, warnings).
+
+    Per agent, the recording should hold one ``AgentTelemetry`` row per step the agent recorded and
+    one coordinator row per step the coordinator served it.
+    """
+    if dash is None:
+        return {"report": None}, (f"{rrd}: {no_report or 'no dashboard report'}; it may be incomplete",)
+    warnings = []
+    out: dict[str, Any] = {k: dash.get(k) for k in ("received", "dropped", "rejected", "ignored", "overflow",
+                                                     "samples")}
+    out["agents"] = {}
+    got_any = False
+    for aid in agent_ids:
+        want_agent = int(traj[f"{aid}/u"].shape[0]) if f"{aid}/u" in traj else 0
+        want_coord = int(np.asarray(coord.get(f"{aid}/solve_ms", ())).shape[0])
+        s = dash.get("agents", {}).get(aid)
+        got_agent = int(s["agent"]["count"]) if s else 0
+        got_coord = int(s["coordinator"]["count"]) if s else 0
+        got_any = got_any or got_agent > 0 or got_coord > 0
+        out["agents"][aid] = {"agent": got_agent, "agent_expected": want_agent, "coordinator": got_coord,
+                              "coordinator_expected": want_coord, "agent_info": bool(s and s["agent_info"] is not None),
+                              "first_step": s["agent"]["first_step"] if s else None}
+        if got_agent < want_agent or got_coord < want_coord:
+            warnings.append(f"{rrd} holds {got_agent} of {want_agent} steps of {aid} "
+                            f"(and {got_coord} of {want_coord} coordinator rows)"
+                            + (f", from step {s['agent']['first_step']}" if s and s["agent"]["count"] else ""))
+        elif s and s["agent_info"] is None:
+            warnings.append(f"{rrd}: no AgentInfo of {aid} arrived (its bounds and -W are not shown)")
+    if not got_any:
+        warnings = [f"{rrd} holds no data: the dashboard received {dash.get('received', 0)} telemetry samples of "
+                    f"this run (see logs/dashboard.log)"]
+    return out, tuple(warnings)
 
 
 def replay_dir(replay_links: str | None, mode: str) -> str | None:

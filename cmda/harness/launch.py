@@ -5,6 +5,15 @@ to the dashboard). Children die with the launcher (``PR_SET_PDEATHSIG``), Ctrl-C
 forwarded, a child that fails is named and the others are stopped. Each node records to
 ``<out>/nodes``; the launcher merges those records into the same outputs as the in-process
 runner.
+
+Start order (docs/dashboard.md): the coordinator first, since it is the one that listens; the
+launcher's own Zenoh session (progress, readiness) waits until it is linked to it. Then the
+dashboard, when there is one: the launcher waits for its ready file and for its liveliness token
+``cmda/<run>/alive/dashboard/<id>``, declared once it has subscribed. Only then the agents, each
+with ``--await-dashboard``: before its first telemetry it waits until its publisher's matching
+status says a subscriber is there (the coordinator does the same before it serves). Every wait is
+bounded; a dashboard that is not there in time is warned about, never waited for forever, since
+the run does not depend on it. The dashboard's closing report is ``logs/dashboard.json``.
 """
 
 from __future__ import annotations
@@ -21,6 +30,10 @@ from pathlib import Path
 from cmda.transport.base import free_port
 
 PR_SET_PDEATHSIG = 1
+COORDINATOR_UP_S = 60.0     # the coordinator's session links to ours (it imports, loads, listens)
+DASHBOARD_READY_S = 30.0    # the dashboard writes its ready file (it waits for its own link first)
+DASHBOARD_TOKEN_S = 15.0    # then its liveliness token reaches us
+AWAIT_DASHBOARD_S = 10.0    # agents: --await-dashboard (the coordinator: twice that, or until an agent is there)
 
 
 try:  # loaded here, not in the forked child (dlopen after fork is not safe with threads)
@@ -115,36 +128,50 @@ class Launch:
             common += ["--replay-links", str(self.replay_links)]
         if self.zenoh_config:
             common += ["--zenoh-config", self.zenoh_config]
+        extra = [] if self.adapt else ["--no-adapt"]
+        awaiting = []
+        if self.viewer != "none":
+            awaiting = ["--await-dashboard", str(AWAIT_DASHBOARD_S)]
+        coord = self._cli("coordinator", str(self.scenario), *common, "--listen", endpoint, "--record-dir", str(nodes),
+                          "--clock", self.clock, *extra)
+        if awaiting:
+            coord += ["--await-dashboard", str(2 * AWAIT_DASHBOARD_S)]
+        self.children.append(Child("coordinator", coord, logs / "coordinator.log"))
         if self.viewer != "none":
             rrd = self.work / "run.rrd"
             dash = self._cli("dashboard", "--run-id", self.run_id, "--connect", endpoint, "--viewer", self.viewer,
-                             "--out", str(rrd), "--ready-file", str(logs / "dashboard.ready"))
+                             "--out", str(rrd), "--ready-file", str(logs / "dashboard.ready"),
+                             "--summary-file", str(self.summary_path))
             if self.zenoh_config:
                 dash += ["--zenoh-config", self.zenoh_config]
             self.children.append(Child("dashboard", dash, logs / "dashboard.log", critical=False))
-        extra = [] if self.adapt else ["--no-adapt"]
-        coord = self._cli("coordinator", str(self.scenario), *common, "--listen", endpoint, "--record-dir", str(nodes),
-                          "--clock", self.clock, *extra)
-        self.children.append(Child("coordinator", coord, logs / "coordinator.log"))
         for aid in agent_ids:
             args = self._cli("agent", str(self.scenario), "--id", aid, *common, "--connect", endpoint,
                              "--record-dir", str(nodes), "--clock", self.clock, "--time-scale", str(self.time_scale),
-                             *extra)
+                             *extra, *awaiting)
             if self.steps is not None:
                 args += ["--steps", str(self.steps)]
             self.children.append(Child(f"agent {aid}", args, logs / f"agent-{aid}.log"))
         return endpoint
 
-    def _watch_progress(self, endpoint: str, on_step):
-        """Observe the agents' telemetry to report progress (an observer like the dashboard)."""
+    @property
+    def summary_path(self) -> Path:
+        """The dashboard's closing report (``cmda dashboard --summary-file``)."""
+        return self.work / "logs" / "dashboard.json"
+
+    def _session(self, endpoint: str):
         from cmda.transport.zenoh import ZenohTransport
+
+        try:
+            return ZenohTransport("launcher", listen=[], connect=[endpoint], config_file=self.zenoh_config)
+        except Exception as exc:  # noqa: BLE001 - zenoh.ZError and config errors
+            raise LaunchFailed(f"the launcher could not open its Zenoh session to {endpoint} ({exc})") from None
+
+    def _watch_progress(self, tr, on_step) -> None:
+        """Observe the agents' telemetry to report progress (an observer like the dashboard)."""
         from cmda.wire import codec, keys
         from cmda.wire.messages import AgentTelemetry
 
-        try:
-            tr = ZenohTransport("launcher", listen=[], connect=[endpoint], config_file=self.zenoh_config)
-        except Exception:  # noqa: BLE001 - progress is cosmetic; the run does not depend on it
-            return None
         steps: dict[str, int] = {}
 
         def on_sample(key: str, payload: bytes) -> None:
@@ -156,12 +183,44 @@ class Launch:
             on_step(min(steps.values()) if len(steps) == self.n_agents else 0)
 
         tr.subscribe(keys.telemetry_of_kind(self.run_id, "agent"), on_sample)
-        return tr
+
+    def _wait(self, cond, timeout: float, what: str, child: Child, stop_requested: list[int]) -> bool:
+        """Poll ``cond`` until true (True) or ``timeout`` (False); ``child`` exiting is a LaunchFailed."""
+        t_end = time.monotonic() + timeout
+        while not cond():
+            if stop_requested:
+                raise LaunchFailed(f"interrupted by signal {stop_requested[0]} while waiting for {what}")
+            if child.poll() is not None:
+                raise LaunchFailed(f"{child.name} exited with code {child.returncode} while the launcher waited "
+                                   f"for {what}:\n{child.tail()}")
+            if time.monotonic() > t_end:
+                return False
+            time.sleep(0.02)
+        return True
+
+    def _start_dashboard(self, dash: Child, tr, stop_requested: list[int]) -> None:
+        """Start the dashboard and wait (bounded) until it is ready and has subscribed (its token)."""
+        import threading
+
+        from cmda.wire import keys
+
+        announced = threading.Event()
+        tr.watch_liveliness(keys.all_alive(self.run_id, "dashboard"), lambda k, alive: alive and announced.set())
+        dash.start()
+        ready = self.work / "logs" / "dashboard.ready"
+        if not self._wait(ready.exists, DASHBOARD_READY_S, "the dashboard's ready file", dash, stop_requested):
+            raise LaunchFailed(f"the dashboard was not ready within {DASHBOARD_READY_S:g} s:\n{dash.tail()}")
+        if self.viewer == "serve":
+            print(f"cmda: live dashboard at {ready.read_text().strip()}", file=sys.stderr, flush=True)
+        if not self._wait(announced.is_set, DASHBOARD_TOKEN_S, "the dashboard's liveliness token", dash,
+                          stop_requested):
+            print(f"cmda: warning: the dashboard did not announce itself within {DASHBOARD_TOKEN_S:g} s; starting "
+                  f"the agents anyway (the recording may miss their first steps)", file=sys.stderr, flush=True)
 
     def run(self, agent_ids: list[str], on_progress=None, on_step=None) -> None:
         endpoint = self.build(agent_ids)
         self.n_agents = len(agent_ids)
-        watcher = None
+        tr = None
         stop_requested: list[int] = []
 
         def on_signal(signum, frame):  # noqa: ARG001
@@ -169,23 +228,21 @@ class Launch:
 
         old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
+            # the coordinator first: it is the one that listens on `endpoint`
+            coord = next(c for c in self.children if c.name == "coordinator")
+            coord.start()
+            tr = self._session(endpoint)
+            if not self._wait(tr.linked, COORDINATOR_UP_S, "the coordinator's Zenoh session", coord, stop_requested):
+                raise LaunchFailed(f"the coordinator did not come up on {endpoint} within {COORDINATOR_UP_S:g} s:\n"
+                                   f"{coord.tail()}")
             dash = next((c for c in self.children if c.name == "dashboard"), None)
             if dash is not None:
-                dash.start()
-                ready = self.work / "logs" / "dashboard.ready"
-                t_end = time.monotonic() + 30
-                while not ready.exists() and dash.poll() is None and time.monotonic() < t_end:
-                    time.sleep(0.05)
-                if dash.poll() is not None:
-                    raise LaunchFailed(f"the dashboard exited with code {dash.returncode}:\n{dash.tail()}")
-                if self.viewer == "serve" and ready.exists():
-                    url = ready.read_text().strip()
-                    print(f"cmda: live dashboard at {url}", file=sys.stderr, flush=True)
+                self._start_dashboard(dash, tr, stop_requested)
+            if on_step is not None:
+                self._watch_progress(tr, on_step)
             for c in self.children:
                 if c.proc is None:
                     c.start()
-            if on_step is not None:
-                watcher = self._watch_progress(endpoint, on_step)
             t_end = time.monotonic() + self.timeout
             nodes = [c for c in self.children if c.critical]
             while True:
@@ -210,9 +267,21 @@ class Launch:
             if dash is not None:
                 dash.stop(30)
         finally:
-            if watcher is not None:
-                watcher.close()
+            if tr is not None:
+                tr.close()
             for c in reversed(self.children):
                 c.stop()
             for s, h in old.items():
                 signal.signal(s, h)
+
+    def dashboard_report(self) -> tuple[dict | None, str | None]:
+        """The dashboard's closing report (None if it wrote none), and why there is none."""
+        import json
+
+        dash = next((c for c in self.children if c.name == "dashboard"), None)
+        if dash is None:
+            return None, None
+        try:
+            return json.loads(self.summary_path.read_text()), None
+        except (OSError, ValueError):
+            return None, f"the dashboard wrote no report (exit code {dash.returncode}; see logs/dashboard.log)"

@@ -35,6 +35,15 @@ class Transport(ABC):
     @abstractmethod
     def close(self) -> None: ...
 
+    def wait_matched(self, key: str, timeout: float, stop: Any = None) -> bool:
+        """Wait (at most ``timeout`` s) until some subscriber matches ``key``; False if none did.
+
+        A bus in this process delivers to whoever is subscribed when it publishes, with nobody
+        to wait for: True. :class:`cmda.transport.zenoh.ZenohTransport` waits for Zenoh's
+        publisher matching status.
+        """
+        return True
+
 
 def free_port() -> int:
     """A TCP port that is free on 127.0.0.1 right now."""

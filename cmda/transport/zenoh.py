@@ -3,20 +3,31 @@
 Peer mode, multicast scouting off, explicit ``tcp/127.0.0.1:PORT`` endpoints by default.
 Zenoh callbacks only enqueue; the node's own thread does the work (a slow callback would
 stall the whole session).
+
+A ``connect`` endpoint that is not up yet is retried every 0.1 s, backing off to 0.5 s (Zenoh's
+default, 1, 2, 4, 4, ... s, made a dashboard started just before the coordinator miss a whole
+lockstep run: docs/dashboard.md). :meth:`ZenohTransport.wait_matched` waits, bounded, until a
+subscriber somewhere matches a key (Zenoh's publisher matching status, which also holds through
+a router), so that a node's first sample on that key reaches the observers that are there.
 """
 
 from __future__ import annotations
 
 import json
 import threading
+import time
 from typing import Any
 
 from cmda.transport.base import Callback, LiveCallback, Transport
 
+# retry a connect endpoint that is not up yet after 0.1, 0.2, 0.4, 0.5, 0.5, ... s
+CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}
+
 
 def zenoh_config(*, listen: list[str] | None = None, connect: list[str] | None = None,
                  config_file: str | None = None, mode: str = "peer", lease_ms: int = 2000) -> Any:
-    """Peer mode, multicast scouting off, loopback listening by default; a user file is honoured.
+    """Peer mode, multicast scouting off, loopback listening by default, fast connect retries; a user
+    file is honoured.
 
     Values from ``config_file`` win over cmda's defaults, explicit ``listen``/``connect``
     endpoints are added on top.
@@ -28,7 +39,8 @@ def zenoh_config(*, listen: list[str] | None = None, connect: list[str] | None =
     if config_file:  # what the user's file sets: compare its values with zenoh's defaults
         default = zenoh.Config()
         for k, key in (("mode", "mode"), ("scouting", "scouting/multicast/enabled"), ("listen", "listen/endpoints"),
-                       ("connect", "connect/endpoints"), ("transport", "transport/link/tx/lease")):
+                       ("connect", "connect/endpoints"), ("transport", "transport/link/tx/lease"),
+                       ("retry", "connect/retry")):
             if conf.get_json(key) != default.get_json(key):
                 user.add(k)
     if "mode" not in user:
@@ -37,6 +49,8 @@ def zenoh_config(*, listen: list[str] | None = None, connect: list[str] | None =
         conf.insert_json5("scouting/multicast/enabled", "false")
     if "transport" not in user:
         conf.insert_json5("transport/link/tx/lease", json.dumps(lease_ms))
+    if "retry" not in user:
+        conf.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
     if listen is not None:
         conf.insert_json5("listen/endpoints", json.dumps(listen))
     elif "listen" not in user:
@@ -59,7 +73,7 @@ class ZenohTransport(Transport):
         self._lock = threading.Lock()
         self._closed = False
 
-    def publish(self, key: str, payload: bytes) -> None:
+    def _publisher(self, key: str) -> Any:
         pub = self._pubs.get(key)
         if pub is None:
             with self._lock:
@@ -68,7 +82,29 @@ class ZenohTransport(Transport):
                     pub = self.session.declare_publisher(
                         key, congestion_control=self._z.CongestionControl.BLOCK, express=True)
                     self._pubs[key] = pub
-        pub.put(payload)
+        return pub
+
+    def publish(self, key: str, payload: bytes) -> None:
+        self._publisher(key).put(payload)
+
+    def wait_matched(self, key: str, timeout: float, stop: Any = None) -> bool:
+        """Wait until a subscriber (local or remote, directly or through a router) matches ``key``.
+
+        Returns False after ``timeout`` seconds or once ``stop`` (an Event) is set. The publisher
+        declared here is the one :meth:`publish` then uses.
+        """
+        pub = self._publisher(key)
+        t_end = time.monotonic() + timeout
+        while not pub.matching_status.matching:
+            if time.monotonic() >= t_end or (stop is not None and stop.is_set()):
+                return False
+            time.sleep(0.005)
+        return True
+
+    def linked(self) -> bool:
+        """Does this session have a Zenoh link to another peer or to a router right now?"""
+        info = self.session.info
+        return bool(list(info.peers_zid()) or list(info.routers_zid()))
 
     def subscribe(self, pattern: str, callback: Callback) -> Any:
         def on_sample(s: Any) -> None:
