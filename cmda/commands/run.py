@@ -32,6 +32,9 @@ def add_arguments(r: argparse.ArgumentParser) -> None:
     r.add_argument("--time-scale", type=float, default=1.0, metavar="S", help="realtime: tick every dt/S seconds")
     r.add_argument("--viewer", choices=["spawn", "serve", "save", "none"], default="save",
                    help="Rerun dashboard: save run.rrd (default), serve the web viewer, spawn the native viewer")
+    r.add_argument("--keep-viewer", action="store_true",
+                   help="--viewer serve: keep the web viewer up after the run until Ctrl-C (default: only when "
+                        "run from a terminal without --quiet)")
     r.add_argument("--zenoh-config", metavar="FILE.json5")
     r.add_argument("--replay-links", metavar="RUN_DIR",
                    help="replay the realised link traces of an earlier run instead of drawing new fates")
@@ -74,7 +77,7 @@ def _execute_mode(exp: Any, args: argparse.Namespace, work: Path, mode: str, des
                       time_scale=args.time_scale, steps=args.steps, viewer=args.viewer,
                       zenoh_config=args.zenoh_config, replay_links=replay_dir(args.replay_links, mode),
                       designs=designs, progress=None if args.quiet else progress, poll=poll,
-                      keep_viewer=not args.quiet and sys.stdin.isatty())
+                      keep_viewer=args.keep_viewer or (not args.quiet and sys.stdin.isatty()))
     except RunFailed as exc:
         raise CliError(str(exc)) from None
     if bar is not None:

@@ -1,7 +1,16 @@
-"""Serve mode in a real browser: headless Chromium (over CDP) renders the Rerun web viewer.
+"""Serve mode in a real browser: headless Chromium (over CDP) shows a real run over Zenoh.
+
+``cmda run scenarios/wingrock.yaml --clock realtime --viewer serve --keep-viewer`` (the real
+launcher, coordinator, agents and dashboard processes over Zenoh); Chromium opens the URL the run
+prints while the run is going and must show plots: many colours *and* pixels in the palette's
+series colours. The viewer connected to the run but with its panels still empty, measured here,
+had 614 distinct colours and 46 series-coloured pixels (its welcome page has none of the latter),
+so the criteria (> 1000 colours, > 2000 series pixels) tell plots from an empty viewer. Ctrl-C then ends the kept viewer, the run exits 0 and its
+run.rrd holds every step.
 
 Needs the Debian ``chromium-headless-shell`` (or ``chromium``) package; skipped otherwise (the
-test installs nothing). ``CMDA_UPDATE_SCREENSHOT=1`` also writes ``docs/img/dashboard.png``.
+test installs nothing). ``CMDA_UPDATE_SCREENSHOT=1`` also writes ``docs/img/dashboard.png`` (the
+README's and docs/dashboard.md's screenshot) from that run.
 """
 
 from __future__ import annotations
@@ -11,21 +20,19 @@ import importlib.util
 import io
 import json
 import os
+import re
 import shutil
 import signal
-import socket
 import subprocess
 import time
-import urllib.parse
 import urllib.request
 from pathlib import Path
 
 import numpy as np
 import pytest
+from _rrd import missing_steps
+from _runtime_helpers import SCENARIO, cmda_argv
 
-from cmda.dashboard.app import Dashboard
-from cmda.harness.inproc import run_inproc
-from cmda.scenario.load import load_experiment
 from cmda.transport.base import free_port
 
 pytestmark = pytest.mark.integration
@@ -38,7 +45,7 @@ _spec.loader.exec_module(fixture)  # type: ignore[union-attr]
 UPDATE = os.environ.get("CMDA_UPDATE_SCREENSHOT") == "1"
 # SwiftShader (Chromium's GPU process) is the bottleneck: a smaller page and fewer points unless the
 # docs' screenshot is being made
-WIDTH, HEIGHT, STEPS = (1600, 1000, 300) if UPDATE else (1280, 800, 150)
+WIDTH, HEIGHT, STEPS = (1600, 1000, 300) if UPDATE else (1280, 800, 200)  # realtime: 10-15 s
 RENDER_DEADLINE_S = 80.0  # from navigation to a rendered dashboard
 
 
@@ -84,8 +91,9 @@ def _stats(png: bytes) -> tuple[int, float, int]:
     return distinct, float(im.std()), series
 
 
-@pytest.mark.timeout(140)
-def test_web_viewer_renders_the_dashboard_in_headless_chromium(tmp_path: Path) -> None:
+
+@pytest.mark.timeout(240)
+def test_web_viewer_shows_a_realtime_run_over_zenoh_in_headless_chromium(tmp_path: Path, spawn) -> None:
     chrome_bin = _chromium()
     if chrome_bin is None:
         pytest.skip("no headless Chromium: install the Debian package chromium-headless-shell (or chromium)")
@@ -93,16 +101,14 @@ def test_web_viewer_renders_the_dashboard_in_headless_chromium(tmp_path: Path) -
     pytest.importorskip("PIL", reason="Pillow is needed to analyse the screenshot")
 
     load_before = os.getloadavg()[0]
-    dash = Dashboard("browser-run", mode="serve", rrd_path=str(tmp_path / "served.rrd"), quiet=True)
+    out = tmp_path / "out"
+    run = spawn("cmda-run", cmda_argv("run", str(SCENARIO), "--clock", "realtime", "--steps", str(STEPS), "--viewer",
+                                      "serve", "--keep-viewer", "--quiet", "--out", str(out)))
+    run.wait_output("cmda: live dashboard at ", 120, stream="stderr")
+    url = re.search(r"cmda: live dashboard at (\S+)", run.stderr()).group(1)
+    assert url.startswith("http://127.0.0.1:"), url
     chrome = None
     try:
-        assert dash.viewer_url and dash.viewer_url.startswith("http://127.0.0.1:")
-        assert dash.grpc_url and dash.grpc_url.startswith("rerun+http://127.0.0.1:")
-        # the real wing-rock scenario (with its lossy links, so every panel has data), in-process
-        exp = load_experiment(ROOT / "scenarios" / "wingrock_lossy.yaml")
-        run_inproc(exp, "browser-run", steps=STEPS, observer=dash.handle)
-        dash.flush()
-
         dbg = free_port()
         chrome = subprocess.Popen(
             [chrome_bin, "--headless", "--no-sandbox", "--remote-debugging-address=127.0.0.1",
@@ -121,7 +127,9 @@ def test_web_viewer_renders_the_dashboard_in_headless_chromium(tmp_path: Path) -
         cdp = CDP(next(t for t in tabs if t["type"] == "page")["webSocketDebuggerUrl"])
         cdp.call("Emulation.setDeviceMetricsOverride", width=WIDTH, height=HEIGHT, deviceScaleFactor=1, mobile=False)
         t0 = time.monotonic()
-        cdp.call("Page.navigate", url=dash.viewer_url + "&renderer=webgl")  # SwiftShader has WebGL, not WebGPU
+        sep = "&" if "?" in url else "?"
+        cdp.call("Page.navigate", url=url + sep + "renderer=webgl")  # SwiftShader has WebGL, not WebGPU
+        during_run = run.running
 
         # The 43 MB wasm compiles and the first SwiftShader frame renders in ~25-35 s on 2 idle cores
         # (most of it in Chromium's GPU process), more on a loaded host; a capture blocks while the
@@ -147,7 +155,10 @@ def test_web_viewer_renders_the_dashboard_in_headless_chromium(tmp_path: Path) -
                 break
             png, stats = got
             if rendered(stats):
-                # the viewer's "failed to load examples" toast (no internet here) fades after a few seconds
+                # the viewer's "failed to load examples" toast (no internet here) fades after a few seconds;
+                # for the docs' screenshot, wait until the run is over (every step is on the plots)
+                if UPDATE:
+                    run.wait_output("the web viewer stays up until Ctrl-C", 120, stream="stderr")
                 time.sleep(6.0)
                 deadline = max(deadline, time.monotonic() + 20)
                 final = shot()
@@ -158,7 +169,8 @@ def test_web_viewer_renders_the_dashboard_in_headless_chromium(tmp_path: Path) -
         elapsed = time.monotonic() - t0
         (tmp_path / "dashboard.png").write_bytes(png)
         distinct, std, series = stats
-        where = f"after {elapsed:.0f} s; last screenshot: {tmp_path / 'dashboard.png'}"
+        where = (f"after {elapsed:.0f} s (navigated {'during' if during_run else 'after'} the run); "
+                 f"last screenshot: {tmp_path / 'dashboard.png'}")
         ncpu = os.cpu_count() or 1
         load_after = os.getloadavg()[0]
         # Chromium itself adds ~1 per CPU here; other jobs on a shared host can make it take minutes
@@ -168,9 +180,9 @@ def test_web_viewer_renders_the_dashboard_in_headless_chromium(tmp_path: Path) -
         assert distinct > 1000 and std > 10, f"blank page? {stats} {where}"
         assert series > 2000, f"no series drawn? {stats} {where}"
         if UPDATE:
-            out = ROOT / "docs" / "img" / "dashboard.png"
-            out.parent.mkdir(parents=True, exist_ok=True)
-            out.write_bytes(png)
+            img = ROOT / "docs" / "img" / "dashboard.png"
+            img.parent.mkdir(parents=True, exist_ok=True)
+            img.write_bytes(png)
     finally:
         if chrome is not None and chrome.poll() is None:
             os.killpg(chrome.pid, signal.SIGTERM)
@@ -179,8 +191,9 @@ def test_web_viewer_renders_the_dashboard_in_headless_chromium(tmp_path: Path) -
             except subprocess.TimeoutExpired:
                 os.killpg(chrome.pid, signal.SIGKILL)
                 chrome.wait(5)
-        dash.close()
-    # close() stopped the web viewer's process group: its port is free again
-    port = int(urllib.parse.urlsplit(dash.viewer_url).port)
-    with socket.socket() as s:
-        assert s.connect_ex(("127.0.0.1", port)) != 0
+    # the run is over (or ends now): Ctrl-C ends the kept web viewer and the run exits 0 with its outputs
+    run.wait_output("the web viewer stays up until Ctrl-C", 120, stream="stderr")
+    run.signal(signal.SIGINT)
+    assert run.wait(60) == 0, run.describe()
+    assert missing_steps(out / "run.rrd", ("a1", "a2"), STEPS) == [], run.describe()
+    assert "cmda: warning" not in run.stderr(), run.describe()

@@ -4,8 +4,10 @@ Host A (namespace ``cmda-<pid>-<n>-a``, 10.213.X.1/24) runs ``cmda coordinator -
 tcp/10.213.X.1:7447``; host B (``cmda-<pid>-<n>-b``, 10.213.X.2/24) runs both agents with
 ``--connect tcp/10.213.X.1:7447``. Nothing is reachable between the two but the veth link, so
 the run can only work over a real (non-loopback) network path. The node records are written
-to the shared filesystem and must equal an in-process run (:func:`cmda.runner.run_inproc`) to
-1e-9.
+to the shared filesystem and must equal an in-process run (:func:`cmda.harness.inproc.run_inproc`)
+to 1e-9. ``cmda dashboard --connect tcp/10.213.X.1:7447`` runs on host B too, started by hand
+before the agents (which wait for it with ``--await-dashboard``): its run.rrd must hold every
+agent's data once per step, read back.
 
 Needs root (CAP_SYS_ADMIN and CAP_NET_ADMIN) and iproute2 (``ip``); skipped with the reason
 otherwise. Only the two namespaces and the veth pair this test creates are touched, and they
@@ -188,21 +190,35 @@ def test_coordinator_and_agents_in_separate_network_namespaces(netns_pair: Netns
         assert ping.returncode == 0, f"no path {ns.b} -> {ns.addr_a}: {ping.stdout}{ping.stderr}"
 
     nodes: list[Node] = []
+    rrd = tmp_path / "netns.rrd"
+    dash: Node | None = None
     try:
         nodes.append(Node("coordinator", ns.exec_argv(ns.a, [
             *cli, "coordinator", str(SCENARIO), "--run-id", run_id, "--listen", endpoint,
-            "--record-dir", str(records)]), logs))
+            "--record-dir", str(records), "--await-dashboard", "30"]), logs))
+        dash = Node("dashboard", ns.exec_argv(ns.b, [
+            *cli, "dashboard", "--run-id", run_id, "--connect", endpoint, "--viewer", "save", "--out", str(rrd)]), logs)
+        t_end = time.monotonic() + 90
+        while "dashboard: ready" not in dash.log.read_text(errors="replace"):
+            assert dash.proc.poll() is None and time.monotonic() < t_end, dash.describe()
+            time.sleep(0.1)
         for aid in ("a1", "a2"):
             nodes.append(Node(f"agent-{aid}", ns.exec_argv(ns.b, [
                 *cli, "agent", str(SCENARIO), "--id", aid, "--run-id", run_id, "--connect", endpoint,
-                "--record-dir", str(records), "--steps", str(STEPS), "--wait", "90"]), logs))
+                "--record-dir", str(records), "--steps", str(STEPS), "--wait", "90", "--await-dashboard", "10"]),
+                logs))
         deadline = time.monotonic() + 150
         rcs = {n.name: n.wait(deadline) for n in nodes}
         report = "\n".join(n.describe() for n in nodes)
         assert all(rc == 0 for rc in rcs.values()), f"exit codes {rcs}\n{report}"
+        dash.proc.send_signal(signal.SIGTERM)
+        assert dash.wait(time.monotonic() + 30) == 0, dash.describe()
     finally:
-        for n in nodes:
+        for n in (*nodes, *([dash] if dash is not None else [])):
             n.kill()
+    from _rrd import missing_steps
+
+    assert missing_steps(rrd, ("a1", "a2"), STEPS) == [], dash.describe()
 
     # the traffic went over the veth link: 2 agents x 50 steps of commands (~630 B) and observations
     veth = ns.counters(ns.a, ns.veth_a)
