@@ -4,9 +4,9 @@
 launcher, coordinator, agents and dashboard processes over Zenoh); Chromium opens the URL the run
 prints while the run is going and must show plots: many colours *and* pixels in the palette's
 series colours. The viewer connected to the run but with its panels still empty, measured here,
-had 614 distinct colours and 46 series-coloured pixels (its welcome page has none of the latter),
-so the criteria (> 1000 colours, > 2000 series pixels) tell plots from an empty viewer. Ctrl-C then ends the kept viewer, the run exits 0 and its
-run.rrd holds every step.
+had 614 distinct colours and 46 series-coloured pixels, so the criteria (> 1000 colours, > 2000
+series pixels) tell plots from an empty viewer. Ctrl-C then ends the kept viewer, the run exits 0
+and its run.rrd holds every step.
 
 Needs the Debian ``chromium-headless-shell`` (or ``chromium``) package; skipped otherwise (the
 test installs nothing). ``CMDA_UPDATE_SCREENSHOT=1`` also writes ``docs/img/dashboard.png`` (the
