@@ -1,36 +1,51 @@
-"""Figures of a run (matplotlib, headless): states vs reference, controls, weights vs -W."""
+"""Figures of a run (matplotlib, headless): states vs reference, controls, weights vs -W.
+
+:func:`make_figures` builds them as :class:`matplotlib.figure.Figure` objects without pyplot (no
+backend is chosen or changed, so a notebook keeps its own); :func:`write_figures` saves them as
+``<agent>_states.png``, ``<agent>_controls.png``, ``<agent>_weights.png``.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from cmda.scenario.experiment import Experiment  # noqa: E402
+from cmda.scenario.experiment import Experiment
 
 
-def _save(fig, path: Path) -> None:
+def _save(fig: Figure, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp.png")
     fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    plt.close(fig)
     tmp.replace(path)
 
 
 def write_figures(out: Path, exp: Experiment, traj: dict[str, np.ndarray], *,
                   baseline: dict[str, np.ndarray] | None = None) -> list[Path]:
     paths = []
+    for name, fig in make_figures(exp, traj, baseline=baseline).items():
+        p = out / f"{name}.png"
+        _save(fig, p)
+        paths.append(p)
+    return paths
+
+
+def make_figures(exp: Experiment, traj: dict[str, np.ndarray], *,
+                 baseline: dict[str, np.ndarray] | None = None) -> dict[str, Figure]:
+    """Per agent: ``<id>_states``, ``<id>_controls``, ``<id>_weights`` (with ``baseline``: the
+    states of the run without adaptation in the same axes)."""
+    figs: dict[str, Figure] = {}
     for a in exp.agents:
         if f"{a.id}/x" not in traj:
             continue
         t = traj[f"{a.id}/t"]
         x, xr = traj[f"{a.id}/x"], traj[f"{a.id}/x_ref"]
         d = x.shape[1]
-        fig, axes = plt.subplots(d, 1, figsize=(7, 2.4 * d), sharex=True, squeeze=False)
+        fig = Figure(figsize=(7, 2.4 * d))
+        axes = fig.subplots(d, 1, sharex=True, squeeze=False)
         for i in range(d):
             ax = axes[i, 0]
             ax.plot(t, xr[:, i], "k--", lw=1.2, label="reference $x^r$")
@@ -45,13 +60,12 @@ def write_figures(out: Path, exp: Experiment, traj: dict[str, np.ndarray], *,
         axes[0, 0].legend(loc="best", fontsize=8)
         axes[0, 0].set_title(f"{exp.name} / {a.id}: states")
         axes[-1, 0].set_xlabel("time [s]")
-        p = out / f"{a.id}_states.png"
-        _save(fig, p)
-        paths.append(p)
+        figs[f"{a.id}_states"] = fig
 
         tu = t[:-1]
         m = a.model.m
-        fig, axes = plt.subplots(m, 1, figsize=(7, 2.6 * m), sharex=True, squeeze=False)
+        fig = Figure(figsize=(7, 2.6 * m))
+        axes = fig.subplots(m, 1, sharex=True, squeeze=False)
         for i in range(m):
             ax = axes[i, 0]
             ax.plot(tu, traj[f"{a.id}/u_mpc"][:, i], label="$u^m$ (MPC)")
@@ -64,16 +78,15 @@ def write_figures(out: Path, exp: Experiment, traj: dict[str, np.ndarray], *,
         axes[0, 0].legend(loc="best", fontsize=8)
         axes[0, 0].set_title(f"{exp.name} / {a.id}: control components")
         axes[-1, 0].set_xlabel("time [s]")
-        p = out / f"{a.id}_controls.png"
-        _save(fig, p)
-        paths.append(p)
+        figs[f"{a.id}_controls"] = fig
 
         K = traj[f"{a.id}/K"]
-        fig, ax = plt.subplots(figsize=(7, 3))
+        fig = Figure(figsize=(7, 3))
+        ax = fig.subplots()
         mq = K.shape[1] * K.shape[2]
         Kf = K.reshape(K.shape[0], mq)
         negW = (-a.W).reshape(mq)
-        colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+        colors = matplotlib.rcParams["axes.prop_cycle"].by_key()["color"]
         for j in range(mq):
             c = colors[j % len(colors)]
             ax.plot(t, Kf[:, j], color=c, lw=1.2, label=f"$K_{{{j + 1}}}$")
@@ -82,7 +95,5 @@ def write_figures(out: Path, exp: Experiment, traj: dict[str, np.ndarray], *,
         ax.set_xlabel("time [s]")
         ax.grid(alpha=0.3)
         ax.legend(loc="best", fontsize=7, ncol=min(mq, 5))
-        p = out / f"{a.id}_weights.png"
-        _save(fig, p)
-        paths.append(p)
-    return paths
+        figs[f"{a.id}_weights"] = fig
+    return figs

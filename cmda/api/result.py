@@ -1,0 +1,306 @@
+"""Results of :func:`cmda.run`: typed metrics, trajectories as xarray / pandas, figures, run folders.
+
+A :class:`Result` holds what a ``cmda run`` folder holds: the merged trajectories (the arrays of
+``trajectories.npz``, keyed ``<agent>/<name>``) and the metrics (``metrics.json``). ``save(dir)``
+writes that folder with the same code as the CLI (:func:`cmda.harness.report.write_outputs`) plus
+``scenario.yaml``; :func:`open_run` reads a folder back (one written by ``cmda run`` too).
+xarray and pandas are imported only when a Dataset or DataFrame is asked for.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Mapping
+
+import numpy as np
+
+from cmda.api.experiment import Experiment
+
+if TYPE_CHECKING:
+    import pandas
+    import xarray
+    from matplotlib.figure import Figure
+
+__all__ = ["AgentMetrics", "Comparison", "Metrics", "Result", "Verdict", "open_run"]
+
+SCENARIO_FILE = "scenario.yaml"
+
+
+@dataclass(frozen=True)
+class AgentMetrics:
+    """One agent's entry of ``metrics.json`` (``extra``: every other key, as in the file)."""
+
+    final_error: float
+    tail_rms: float
+    tracking_iae: float
+    cost: float
+    max_state_violation: float
+    max_input_violation: float
+    weight_error: float
+    lyapunov_monotone: bool
+    saturated_steps: int
+    deadline_misses: int
+    commands_missed: int
+    plan_steps: int
+    fallback_steps: int
+    observations_missed: int = 0
+    mpc_failures: int = 0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> AgentMetrics:
+        names = {f.name for f in fields(cls)} - {"extra"}
+        return cls(**{k: d[k] for k in names if k in d}, extra={k: v for k, v in d.items() if k not in names})
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """How the run went (``status``: ``ok`` | ``degraded`` | ``failed``), when the run reports one."""
+
+    status: str
+    reasons: tuple[str, ...] = ()
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> Verdict:
+        reasons = d.get("reasons", ())
+        return cls(str(d.get("status")), tuple(str(r) for r in reasons) if isinstance(reasons, (list, tuple)) else (),
+                   {k: v for k, v in d.items() if k not in ("status", "reasons")})
+
+
+@dataclass(frozen=True)
+class Metrics:
+    """``metrics.json`` as typed objects; ``raw`` is the file's content, unchanged."""
+
+    scenario: str
+    mode: str
+    transport: str
+    clock: str
+    steps: int
+    dt: float
+    seed: int
+    agents: dict[str, AgentMetrics]
+    raw: dict[str, Any] = field(repr=False)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> Metrics:
+        return cls(scenario=d["scenario"], mode=d["mode"], transport=d["transport"], clock=d["clock"],
+                   steps=int(d["steps"]), dt=float(d["dt"]), seed=int(d["seed"]),
+                   agents={aid: AgentMetrics.from_dict(m) for aid, m in d["agents"].items()}, raw=dict(d))
+
+    def to_dict(self) -> dict[str, Any]:
+        return json.loads(json.dumps(self.raw))
+
+    def to_dataframe(self) -> pandas.DataFrame:
+        """One row per agent, one column per scalar metric."""
+        import pandas as pd
+
+        rows = []
+        for aid, m in self.agents.items():
+            row: dict[str, Any] = {"agent": aid, "mode": self.mode}
+            row.update({f.name: getattr(m, f.name) for f in fields(m) if f.name != "extra"})
+            rows.append(row)
+        return pd.DataFrame(rows).set_index("agent")
+
+
+# Per-agent arrays of trajectories.npz: (name, per-step axis length offset, other dims)
+_VARS: dict[str, tuple[str, ...]] = {
+    "x": ("state",), "x_ref": ("state",), "u": ("input",), "u_ref": ("input",), "u_mpc": ("input",),
+    "u_adapt": ("input",), "K": ("input", "feature"), "V_a": (), "source": (), "saturated": (),
+}
+_DOCS = {
+    "x": "state x_t", "x_ref": "reference x^r_t (governor)", "u": "applied input u_t = sat(u^m + u^a)",
+    "u_ref": "reference input u^r_t", "u_mpc": "MPC component u^m_t", "u_adapt": "adaptive component u^a_t",
+    "K": "learned weights K_t (compare with -W)", "V_a": "Lyapunov function V_a of the weight error",
+    "source": "which MPC component was applied (0 fresh, 1 buffered plan, 2 fallback)",
+    "saturated": "the input was saturated",
+}
+
+
+class Result:
+    """One run (one mode) of an experiment: ``metrics``, ``verdict``, ``trajectories``, ``plot``, ``save``."""
+
+    def __init__(self, experiment: Experiment | None, arrays: Mapping[str, np.ndarray], metrics: Mapping[str, Any],
+                 warnings: tuple[str, ...] = ()):
+        self.experiment = experiment
+        self.arrays: dict[str, np.ndarray] = dict(arrays)
+        self.metrics = Metrics.from_dict(metrics)
+        self.warnings = tuple(warnings)
+
+    @property
+    def verdict(self) -> Verdict | None:
+        """The run's verdict from ``metrics.json`` (``None`` when this version of the runtime gives none)."""
+        v = self.metrics.raw.get("verdict")
+        return Verdict.from_dict(v) if isinstance(v, Mapping) else None
+
+    @property
+    def agent_ids(self) -> list[str]:
+        return sorted({k.split("/", 1)[0] for k in self.arrays}, key=self._agent_order)
+
+    def _agent_order(self, aid: str) -> tuple[int, str]:
+        ids = list(self.metrics.agents)
+        return (ids.index(aid) if aid in ids else len(ids), aid)
+
+    @property
+    def trajectories(self) -> xarray.Dataset:
+        """The trajectories as an xarray Dataset with dimensions ``agent``, ``step``, ``state``,
+        ``input``, ``feature`` and the coordinate ``time`` (seconds, ``step * dt``).
+
+        Inputs have one step fewer than states: their last step is NaN (``saturated``: False,
+        ``source``: -1). Agents with fewer states, inputs or features than others are NaN-padded.
+        """
+        import xarray as xr
+
+        ids = self.agent_ids
+        dt = self.metrics.dt
+        T = max(self.arrays[f"{a}/x"].shape[0] for a in ids) if ids else 0
+        d = max((self.arrays[f"{a}/x"].shape[1] for a in ids), default=0)
+        m = max((self.arrays[f"{a}/u"].shape[1] for a in ids), default=0)
+        q = max((self.arrays[f"{a}/K"].shape[2] for a in ids), default=0)
+        size = {"state": d, "input": m, "feature": q}
+        data_vars = {}
+        for name, dims in _VARS.items():
+            shape = (len(ids), T) + tuple(size[x] for x in dims)
+            src = [self.arrays[f"{a}/{name}"] for a in ids]
+            if name == "saturated":
+                out = np.zeros(shape, dtype=bool)
+            elif name == "source":
+                out = np.full(shape, -1, dtype=np.int16)
+            else:
+                out = np.full(shape, np.nan)
+            for i, s in enumerate(src):
+                out[(i,) + tuple(slice(0, n) for n in s.shape)] = s
+            data_vars[name] = (("agent", "step") + dims, out, {"description": _DOCS[name]})
+        steps = np.arange(T)
+        coords = {"agent": ids, "step": steps, "time": ("step", steps * dt, {"units": "s"}),
+                  "state": np.arange(d), "input": np.arange(m), "feature": np.arange(q)}
+        attrs = {k: self.metrics.raw.get(k) for k in ("scenario", "mode", "transport", "clock", "seed", "dt")}
+        ds = xr.Dataset(data_vars, coords=coords, attrs={k: v for k, v in attrs.items() if v is not None})
+        if self.experiment is not None:
+            W = np.full((len(ids), m, q), np.nan)
+            for i, a in enumerate(ids):
+                w = self.experiment.resolved.agent(a).W
+                W[i, : w.shape[0], : w.shape[1]] = w
+            ds["W"] = (("agent", "input", "feature"), W, {"description": "the plant's true weights W"})
+        return ds
+
+    def to_dataframe(self) -> pandas.DataFrame:
+        """The trajectories in long form: one row per (agent, step, variable, component) with
+        columns ``agent, step, time, variable, index, value`` (``index``: the component,
+        ``"i"`` or ``"i,j"`` for ``K``; empty for scalars). Padded entries are left out."""
+        import pandas as pd
+
+        dt = self.metrics.dt
+        parts = []
+        for a in self.agent_ids:
+            for name, dims in _VARS.items():
+                arr = np.asarray(self.arrays[f"{a}/{name}"])
+                n = arr.shape[0]
+                flat = arr.reshape(n, -1).astype(float)
+                if len(dims) == 0:
+                    labels = [""]
+                elif len(dims) == 1:
+                    labels = [str(i) for i in range(arr.shape[1])]
+                else:
+                    labels = [f"{i},{j}" for i in range(arr.shape[1]) for j in range(arr.shape[2])]
+                steps = np.repeat(np.arange(n), len(labels))
+                parts.append(pd.DataFrame({"agent": a, "step": steps, "time": steps * dt, "variable": name,
+                                           "index": np.tile(labels, n), "value": flat.reshape(-1)}))
+        cols = ["agent", "step", "time", "variable", "index", "value"]
+        return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=cols)
+
+    def plot(self, baseline: Result | None = None) -> dict[str, Figure]:
+        """The CLI's figures (``<agent>_states``, ``_controls``, ``_weights``) as matplotlib figures."""
+        from cmda.harness.figures import make_figures
+
+        exp = self._need_experiment("plot")
+        return make_figures(exp.resolved, self.arrays, baseline=None if baseline is None else baseline.arrays)
+
+    def _need_experiment(self, what: str) -> Experiment:
+        if self.experiment is None:
+            raise ValueError(f"{what}: expected a result that knows its experiment, got none (open the run with "
+                             f"cmda.open(dir, experiment=cmda.load(...)))")
+        return self.experiment
+
+    def save(self, out: str | Path, *, figures: bool = True) -> Path:
+        """Write a run folder like ``cmda run --out``: ``trajectories.npz``, ``metrics.json``,
+        ``figures/`` (and ``scenario.yaml``, so that :func:`cmda.open` can rebuild the experiment)."""
+        from cmda.harness import report
+
+        out = Path(out)
+        exp = self._need_experiment("save") if figures else self.experiment
+        report.write_outputs(out, exp.resolved if exp is not None else None, self.arrays, self.metrics.raw,
+                             figures=figures)
+        if exp is not None:
+            (out / SCENARIO_FILE).write_text(exp.to_yaml())
+        return out
+
+    def __repr__(self) -> str:
+        m = self.metrics
+        return (f"Result({m.scenario!r}, mode={m.mode!r}, transport={m.transport!r}, steps={m.steps}, "
+                f"agents={list(m.agents)})")
+
+
+class Comparison:
+    """Adaptive and baseline runs of the same experiment and seed (``cmda run --compare``)."""
+
+    def __init__(self, adaptive: Result, baseline: Result):
+        self.adaptive = adaptive
+        self.baseline = baseline
+
+    @property
+    def experiment(self) -> Experiment | None:
+        return self.adaptive.experiment
+
+    def plot(self) -> dict[str, Figure]:
+        """The CLI's comparison figures (adaptive and baseline in the same axes)."""
+        return self.adaptive.plot(baseline=self.baseline)
+
+    def to_dataframe(self) -> pandas.DataFrame:
+        """Both runs in long form, with a ``mode`` column."""
+        import pandas as pd
+
+        a, b = self.adaptive.to_dataframe(), self.baseline.to_dataframe()
+        a.insert(0, "mode", "adaptive")
+        b.insert(0, "mode", "baseline")
+        return pd.concat([a, b], ignore_index=True)
+
+    def save(self, out: str | Path) -> Path:
+        """Write the folder of ``cmda run --compare``: ``adaptive/``, ``baseline/``, ``figures/``."""
+        from cmda.harness.figures import write_figures
+
+        out = Path(out)
+        self.adaptive.save(out / "adaptive", figures=False)
+        self.baseline.save(out / "baseline", figures=False)
+        exp = self.adaptive._need_experiment("save")
+        write_figures(out / "figures", exp.resolved, self.adaptive.arrays, baseline=self.baseline.arrays)
+        (out / SCENARIO_FILE).write_text(exp.to_yaml())
+        return out
+
+    def __repr__(self) -> str:
+        return f"Comparison(adaptive={self.adaptive!r}, baseline={self.baseline!r})"
+
+
+def _read_one(folder: Path, exp: Experiment | None) -> Result:
+    with np.load(folder / "trajectories.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    metrics = json.loads((folder / "metrics.json").read_text())
+    return Result(exp, arrays, metrics)
+
+
+def open_run(path: str | Path, *, experiment: Experiment | None = None) -> Result | Comparison:
+    """Read a run folder (``cmda run --out DIR`` or :meth:`Result.save`) back into a Result, or a
+    Comparison for a ``--compare`` folder. The experiment comes from ``experiment`` or the folder's
+    ``scenario.yaml`` (a CLI folder has none: pass ``experiment=cmda.load(...)`` to plot it)."""
+    p = Path(path)
+    exp = experiment
+    if exp is None and (p / SCENARIO_FILE).is_file():
+        exp = Experiment.from_yaml(p / SCENARIO_FILE)
+    if (p / "trajectories.npz").is_file():
+        return _read_one(p, exp)
+    if (p / "adaptive" / "trajectories.npz").is_file() and (p / "baseline" / "trajectories.npz").is_file():
+        return Comparison(_read_one(p / "adaptive", exp), _read_one(p / "baseline", exp))
+    raise FileNotFoundError(f"{p}: expected a run folder (trajectories.npz and metrics.json, or adaptive/ and "
+                            f"baseline/), got none")

@@ -1,0 +1,147 @@
+"""The Python API (cmda.run / check / sweep / open) against the CLI: a real ``cmda`` subprocess
+and the API give the same trajectories (bit for bit) and the same metrics for the same scenario
+and seed; a Result round-trips through save/open; the issue's one-liner prints a Dataset."""
+
+from __future__ import annotations
+
+import io
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from _runtime_helpers import ROOT, run_cli
+
+import cmda
+
+WINGROCK = ROOT / "scenarios" / "wingrock.yaml"
+STEPS = 40
+
+
+def _deterministic(obj: Any) -> Any:
+    """Metrics without wall-clock measurements (``*_ms`` percentiles, timed events)."""
+    if isinstance(obj, dict):
+        return {k: _deterministic(v) for k, v in obj.items() if not k.endswith("_ms") and k not in ("events",)}
+    if isinstance(obj, list):
+        return [_deterministic(v) for v in obj]
+    return obj
+
+
+def _same_arrays(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> None:
+    assert sorted(a) == sorted(b)
+    for k in a:
+        assert a[k].dtype == b[k].dtype and a[k].shape == b[k].shape, k
+        assert np.array_equal(a[k], b[k]), f"{k} differs"
+
+
+@pytest.mark.timeout(240)
+def test_api_and_cli_give_the_same_run(tmp_path: Path):
+    exp = cmda.load(WINGROCK).with_seed(3)
+    out = tmp_path / "cli"
+    rc, so, se = run_cli(["run", str(WINGROCK), "--transport", "inproc", "--compare", "--steps", str(STEPS),
+                          "--seed", "3", "--viewer", "none", "--quiet", "--out", str(out)], 200, tmp_path / "logs")
+    assert rc == 0, se[-3000:]
+    api = cmda.run(exp, steps=STEPS, compare=True, out=tmp_path / "api")
+    assert isinstance(api, cmda.Comparison)
+    cli = cmda.open(out, experiment=exp)
+    assert isinstance(cli, cmda.Comparison)
+    for mode in ("adaptive", "baseline"):
+        a, c = getattr(api, mode), getattr(cli, mode)
+        _same_arrays(a.arrays, c.arrays)
+        assert _deterministic(a.metrics.raw) == _deterministic(c.metrics.raw)
+        assert a.metrics.mode == mode and a.metrics.seed == 3 and a.metrics.steps == STEPS
+        assert a.trajectories.identical(c.trajectories)
+    # the same folder layout and figure names as the CLI
+    names = sorted(p.name for p in (out / "figures").glob("*.png"))
+    assert names == sorted(p.name for p in (tmp_path / "api" / "figures").glob("*.png"))
+    assert names == sorted(f"{k}.png" for k in api.plot())
+    assert (tmp_path / "api" / "adaptive" / "nodes").is_dir()
+    # adaptation helps (the paper's claim, on this short run: a sanity check of the comparison)
+    for aid in exp.agent_ids:
+        assert api.adaptive.metrics.agents[aid].weight_error < api.baseline.metrics.agents[aid].weight_error
+
+
+@pytest.mark.timeout(120)
+def test_result_round_trips_through_save_and_open(tmp_path: Path):
+    exp = cmda.load(WINGROCK).with_agents(a2={"x0": [5.0, -5.0]})
+    r = cmda.run(exp, steps=25)
+    assert isinstance(r, cmda.Result)
+    r.save(tmp_path / "run")
+    back = cmda.open(tmp_path / "run")
+    assert isinstance(back, cmda.Result)
+    _same_arrays(r.arrays, back.arrays)
+    assert back.metrics == r.metrics and back.metrics.raw == r.metrics.raw
+    assert back.experiment == exp
+    assert back.trajectories.identical(r.trajectories)
+    assert json.loads((tmp_path / "run" / "metrics.json").read_text()) == r.metrics.raw
+    # the Dataset and the long DataFrame hold the arrays
+    ds = r.trajectories
+    assert dict(ds.sizes) == {"agent": 2, "step": 26, "state": 2, "input": 1, "feature": 5}
+    assert np.allclose(ds["time"].values, np.arange(26) * exp.dt) and ds["time"].attrs["units"] == "s"
+    assert np.array_equal(ds["x"].sel(agent="a2").values, r.arrays["a2/x"])
+    assert np.array_equal(ds["u"].sel(agent="a1").values[:-1], r.arrays["a1/u"])
+    assert np.isnan(ds["u"].sel(agent="a1").values[-1]).all()
+    assert np.array_equal(ds["K"].sel(agent="a1").values, r.arrays["a1/K"])
+    df = r.to_dataframe()
+    assert list(df.columns) == ["agent", "step", "time", "variable", "index", "value"]
+    x1 = df[(df.agent == "a1") & (df.variable == "x") & (df["index"] == "1")].sort_values("step")
+    assert np.array_equal(x1["value"].to_numpy(), r.arrays["a1/x"][:, 1])
+    assert len(df) == sum(v.size for v in r.arrays.values()) - sum(r.arrays[f"{a}/t"].size for a in ("a1", "a2"))
+    assert r.metrics.to_dataframe().loc["a1", "final_error"] == r.metrics.agents["a1"].final_error
+
+
+@pytest.mark.timeout(120)
+def test_the_issue_one_liner_prints_a_dataset():
+    code = "import cmda; r = cmda.run(cmda.load('scenarios/wingrock.yaml'), steps=50); print(r.trajectories)"
+    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=110)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert p.stdout.startswith("<xarray.Dataset>")
+    assert "(agent: 2, step: 51, state: 2, input: 1, feature: 5)" in p.stdout
+
+
+@pytest.mark.timeout(120)
+def test_check_gives_the_cli_rows_as_data(tmp_path: Path):
+    exp = cmda.load(WINGROCK)
+    c = cmda.check(exp)
+    rc, so, se = run_cli(["check", str(WINGROCK)], 100, tmp_path / "logs")
+    assert rc == (0 if c.runnable else 1), se
+    timed = re.compile(r"\d+ ms")  # the governor's solve time
+    assert timed.sub("ms", str(c)) in timed.sub("ms", so)
+    assert f"{sum(1 for r in c if r.holds)} of {len(c)} checks hold" in so
+    df = c.to_dataframe()
+    assert list(df.columns) == ["agent", "name", "holds", "detail"] and len(df) == len(c.rows)
+
+
+@pytest.mark.timeout(180)
+def test_sweep_gives_the_cli_table(tmp_path: Path):
+    import pandas as pd
+
+    exp = cmda.load(WINGROCK)
+    df = cmda.sweep(exp, loss=[0.0, 0.3], policy=["buffer", "zero"], seeds=1, steps=20)
+    rc, so, se = run_cli(["sweep", str(WINGROCK), "--loss", "0,0.3", "--policy", "buffer,zero", "--seeds", "1",
+                          "--steps", "20", "--jobs", "1", "--quiet", "--out", str(tmp_path / "sw")], 170,
+                         tmp_path / "logs")
+    assert rc == 0, se[-3000:]
+    csv = pd.read_csv(io.StringIO((tmp_path / "sw" / "sweep.csv").read_text()))
+    assert list(df.columns) == list(csv.columns) and len(df) == len(csv) == 4
+    keep = [c for c in df.columns if c != "wall_s"]
+    pd.testing.assert_frame_equal(df[keep].reset_index(drop=True), csv[keep], check_dtype=False)
+
+
+@pytest.mark.timeout(60)
+def test_bad_arguments_are_named():
+    exp = cmda.load(WINGROCK)
+    with pytest.raises(ValueError, match="transport"):
+        cmda.run(exp, transport="udp")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="realtime"):
+        cmda.run(exp, clock="realtime")
+    with pytest.raises(ValueError, match="out="):
+        cmda.run(exp, viewer="save")
+    with pytest.raises(ValueError, match="steps"):
+        cmda.run(exp, steps=0)
+    with pytest.raises(FileNotFoundError):
+        cmda.open(ROOT / "scenarios")
