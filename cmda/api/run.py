@@ -117,7 +117,8 @@ def run(experiment: Experiment, *, transport: Transport = "inproc", clock: Clock
         raise ValueError(f"out: expected a new or empty directory, got existing {str(out)!r} (nothing was changed)")
     exp = experiment.resolved
     designs = design_all(exp)
-    rows = assumptions.report(exp, designs)
+    # runnable = every governor feasible (the rule of `cmda run`); the full report is cmda.check
+    rows = [assumptions.governor_row(exp, a, designs[a.id]) for a in exp.agents]
     if not assumptions.runnable(rows):
         bad = [r.detail for r in rows if r.name == "governor feasible" and not r.holds]
         raise RunError(f"{exp.source}: governor: {bad[0] if bad else 'not runnable'}")
