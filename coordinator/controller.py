@@ -4,19 +4,32 @@
 :class:`coordinator.design.NominalAgent`). :meth:`AgentController.join` solves the reference
 governor from the state the agent reports and builds its tracking MPC once: the result is a
 :class:`Joined` value, and :meth:`AgentController.command` needs one, so there is no command
-before the join. A failed solve is data (``MpcResult.ok`` False, the shifted previous plan):
+before the join. The caller keeps the last :class:`MpcResult` and hands it back as ``previous``
+(the warm start); a failed solve is data (``MpcResult.ok`` False, the shifted previous plan):
 the caller counts it.
+
+:func:`controllers` builds one controller per agent; agents of one linear design (same ``A``,
+``B``, horizon, weights, ``beta``) share one condensed QP, built and factored once.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from coordinator.design import AgentDesign
 from coordinator.governor import Reference, solve_governor
-from coordinator.mpc import LinearTrackingMPC, MpcResult, NonlinearTrackingMPC, make_mpc
+from coordinator.mpc import (
+    LINEAR_SOLVERS,
+    CondensedQP,
+    MpcResult,
+    TrackingMPC,
+    build_condensed,
+    condensed_key,
+    make_mpc,
+)
 
 
 @dataclass(frozen=True)
@@ -33,12 +46,12 @@ class Joined:
     solver and its warm start, a resource built once)."""
 
     ref: Reference
-    mpc: LinearTrackingMPC | NonlinearTrackingMPC
+    mpc: TrackingMPC
 
 
 class AgentController:
-    def __init__(self, design: AgentDesign, *, adapt: bool = True):
-        self.design, self.adapt = design, adapt
+    def __init__(self, design: AgentDesign, *, adapt: bool = True, condensed: CondensedQP | None = None):
+        self.design, self.adapt, self.condensed = design, adapt, condensed
         self.agent = design.agent
 
     def join(self, x0: np.ndarray) -> Joined:
@@ -46,10 +59,35 @@ class AgentController:
         d, a = self.design, self.agent
         ref = solve_governor(a.model, np.asarray(x0, float), a.x_e, a.u_e, a.governor.horizon, d.Q_gov, d.R_gov,
                              d.X_r, d.U_r, max_horizon=a.governor.max_horizon)
-        mpc = make_mpc(a.model, ref, a.mpc.horizon, d.Q_mpc, d.R_mpc, d.Qf, a.mpc.beta, a.U, a.mpc.max_iter)
+        s = a.mpc
+        mpc = make_mpc(a.model, ref, a.U, N=s.horizon, Q=d.Q_mpc, R=d.R_mpc, Qf=d.Qf, beta=s.beta, solver=s.solver,
+                       max_iter=s.max_iter, condensed=self.condensed)  # type: ignore[arg-type]
         return Joined(ref, mpc)
 
-    def command(self, joined: Joined, step: int, x: np.ndarray, u_a: np.ndarray) -> CommandPlan:
-        """The tracking MPC's plan from ``x_t`` (``u + u^a_t`` in ``U``) and the reference at ``step``."""
-        res = joined.mpc.solve(np.asarray(x, float), step, np.asarray(u_a, float))
+    def command(self, joined: Joined, step: int, x: np.ndarray, u_a: np.ndarray,
+                previous: MpcResult | None) -> CommandPlan:
+        """The tracking MPC's plan from ``x_t`` (``u + u^a_t`` in ``U``) and the reference at ``step``;
+        ``previous``: the last result of this agent's MPC (None at the first step)."""
+        res = joined.mpc.solve(np.asarray(x, float), step, np.asarray(u_a, float), previous)
         return CommandPlan(step, res, joined.ref.x_at(step), joined.ref.u_at(step))
+
+
+def shared_condensed(designs: dict[str, AgentDesign]) -> dict[str, CondensedQP]:
+    """The condensed QP of every agent with a linear solver, one object per distinct design."""
+    built: dict[Any, CondensedQP] = {}
+    out: dict[str, CondensedQP] = {}
+    for aid, d in designs.items():
+        a = d.agent
+        if a.mpc.solver not in LINEAR_SOLVERS or a.model.A is None:
+            continue
+        key = condensed_key(a.model.A, a.model.B, a.mpc.horizon, d.Q_mpc, d.R_mpc, d.Qf, a.mpc.beta)
+        if key not in built:
+            built[key] = build_condensed(a.model.A, a.model.B, a.mpc.horizon, d.Q_mpc, d.R_mpc, d.Qf, a.mpc.beta)
+        out[aid] = built[key]
+    return out
+
+
+def controllers(designs: dict[str, AgentDesign], *, adapt: bool = True) -> dict[str, AgentController]:
+    """One controller per agent; agents of one linear design share its condensed QP."""
+    qp = shared_condensed(designs)
+    return {aid: AgentController(d, adapt=adapt, condensed=qp.get(aid)) for aid, d in designs.items()}

@@ -30,8 +30,9 @@ from cmda.scenario.experiment import Experiment
 from cmda.transport.base import Transport
 from cmda.wire import codec, keys
 from cmda.wire.messages import Command, CoordinatorTelemetry, DesignInfo, Envelope, Event, Observation
-from coordinator.controller import AgentController, Joined
+from coordinator.controller import AgentController, Joined, controllers
 from coordinator.design import AgentDesign, design_all
+from coordinator.mpc import MpcResult
 
 ROLE = keys.COORDINATOR
 ALIVE = "__alive__/"  # inbox marker: an agent's liveliness token appeared (b"1") or disappeared (b"0")
@@ -41,6 +42,7 @@ class _Served:
     def __init__(self, ctrl: AgentController):
         self.ctrl = ctrl
         self.joined: Joined | None = None
+        self.last_result: MpcResult | None = None  # the MPC's last result: handed back as its warm start
         self.mpc_failures = 0                  # solves that returned ok=False (the shifted previous plan)
         self.done = False
         self.lost = False
@@ -69,7 +71,7 @@ class CoordinatorNode(NodeBase):
         self.exp, self.tr, self.adapt = exp, transport, adapt
         self.clock: Clock = clock if clock is not None else LockstepClock(exp.dt, exp.runtime.deadline)
         self.designs = designs or design_all(exp)
-        self.served = {aid: _Served(AgentController(d, adapt=adapt)) for aid, d in self.designs.items()}
+        self.served = {aid: _Served(c) for aid, c in controllers(self.designs, adapt=adapt).items()}
         self.downlinks: dict[str, LinkSender] = {}
         for aid, link in (downlinks or {}).items():
             k = keys.cmd(run_id, aid)
@@ -175,6 +177,10 @@ class CoordinatorNode(NodeBase):
             info = DesignInfo(self.header(step), aid, d.X_r.lo, d.X_r.hi, d.U_r.lo, d.U_r.hi, ref.x, ref.u)
             self.tr.publish(keys.telemetry(self.run_id, "design", aid), codec.encode(info))
             self.event("info", f"agent {aid} joined at step {step}; governor solved in {ref.solve_ms:.1f} ms")
+            codegen_error = getattr(joined.mpc, "codegen_error", None)
+            if codegen_error:
+                self.event("warn", f"agent {aid}: MPC not compiled to C, using CasADi's virtual machine "
+                                   f"(slower): {codegen_error.splitlines()[0]}")
         s.observations_missed += max(0, step - s.last_step - 1)  # realtime: gaps in the steps received
         src = {0: "fresh", 1: "plan", 2: "fallback"}.get(obs.applied_source)
         if src is not None:
@@ -186,8 +192,8 @@ class CoordinatorNode(NodeBase):
                predicted: bool, arrival: float | None, t_in: float) -> None:
         s.last_step = step
         s.x_hat, s.u_a = np.asarray(x, float), np.asarray(u_a, float)
-        plan = s.ctrl.command(joined, step, x, u_a)
-        r = plan.result
+        plan = s.ctrl.command(joined, step, x, u_a, s.last_result)
+        r = s.last_result = plan.result
         if not r.ok:
             s.mpc_failures += 1
         s.u_m = r.u_plan[0]

@@ -20,7 +20,10 @@ from netem.config import LinkConfig
 
 @dataclass(frozen=True, eq=False)
 class MpcSettings:
-    """The tracking MPC of one agent, in its own dimensions (``Qf`` None: the LQR/DARE weight)."""
+    """The tracking MPC of one agent, in its own dimensions (``Qf`` None: the LQR/DARE weight).
+
+    ``solver`` is resolved (never ``auto``): ``daqp`` | ``osqp`` (linear models) | ``ipopt`` | ``sqp`` | ``rti``.
+    """
 
     horizon: int
     Q: np.ndarray
@@ -28,6 +31,7 @@ class MpcSettings:
     Qf: np.ndarray | None
     beta: float
     max_iter: int
+    solver: str = "ipopt"
 
 
 @dataclass(frozen=True, eq=False)

@@ -228,7 +228,13 @@ def resolve(cfg: ScenarioCfg, source: str, links: Any = None) -> Experiment:
         else:
             Qf = None
         tightening = _tightening(cfg, model, Q_mpc, R_mpc, source)
-        mpc = MpcSettings(cfg.mpc.horizon, Q_mpc, R_mpc, Qf, float(cfg.mpc.beta), cfg.mpc.max_iter)
+        solver = cfg.mpc.solver
+        if solver == "auto":
+            solver = "daqp" if model.linear else "ipopt"
+        elif solver in ("daqp", "osqp") and not model.linear:
+            raise ScenarioError(source, "mpc.solver", f"expected ipopt, sqp or rti for a nonlinear model "
+                                f"({solver!r} solves the linear model's QP), got {solver!r}")
+        mpc = MpcSettings(cfg.mpc.horizon, Q_mpc, R_mpc, Qf, float(cfg.mpc.beta), cfg.mpc.max_iter, solver)
         gov = GovernorSettings(cfg.governor.horizon, Q_gov, R_gov, cfg.governor.max_horizon)
         agent_links = links.resolve(a.id) if links is not None else None
         agents.append(AgentSpec(a.id, i, _frozen(x0), _frozen(W), float(a.w_bound), model, feats, _frozen_box(X),

@@ -122,7 +122,9 @@ class MpcCfg(_Strict):
     R: MatrixLike = 1.0
     Qf: MatrixLike | Literal["lqr"] = "lqr"
     beta: float = Field(1.0, ge=1.0)
-    max_iter: int = Field(200, ge=1)
+    max_iter: int = Field(200, ge=1, description="iteration limit of ipopt and sqp")
+    solver: Literal["auto", "ipopt", "sqp", "rti", "daqp", "osqp"] = Field(
+        "auto", description="auto: daqp for a linear model, ipopt otherwise (docs/performance.md)")
 
 
 class AdaptationCfg(_Strict):

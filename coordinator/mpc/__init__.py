@@ -1,37 +1,75 @@
-"""Tracking MPC (paper eq. ``MPC``) on the nominal model.
+"""Tracking MPC (paper eq. ``MPC``) on the nominal model, one per agent, and many at once.
 
-    min  sum_{i<N} ||x_i - x^r_{t+i}||_Q^2 + ||u_i - u^r_{t+i}||_R^2 + beta ||x_N - x^r_{t+N}||_{Qf}^2
-    s.t. x_0 = x_t,  x_{i+1} = F(x_i, u_i),  u_i + u^a_t in U
+    min  sum_{i=1}^{N-1} ||x_i - x^r_{t+i}||_Q^2 + sum_{i=0}^{N-1} ||u_i - u^r_{t+i}||_R^2 + beta ||x_N - x_T||_{Qf}^2
+    s.t. x_0 = x_t,  x_{i+1} = F(x_i, u_i),  u_i + u^a_t in U              (no state or terminal constraint)
 
-No state or terminal constraint. References beyond the governor horizon are ``(x_e, u_e)``.
-The terminal cost is taken about ``x^r_{t+N}``, which is ``x_e`` whenever ``t + N >= N_gov``:
-always in the paper's setting of equal horizons, which its proofs use (``x^r_{t+N} = 0``); with a
-longer governor horizon it keeps the terminal cost consistent with the reference
-(docs/reproduction.md, "terminal cost").
-IPOPT trial points where the model is not finite (the CSTR's ``exp(theta3/z)`` for ``z <= 0``)
-are rejected by its line search; CasADi's per-evaluation warnings about them are silenced.
+``x_T`` (argument ``terminal``): ``x_e`` (``equilibrium``, the paper's ``beta ||x_N - x_e||_Qf``) or
+``x^r_{t+N}`` (``reference``); the scenario key ``mpc.terminal`` is issue #9's. References beyond the
+governor horizon are ``(x_e, u_e)``.
 
-* :class:`LinearTrackingMPC`: condensed QP, OSQP set up once (fixed sparsity); every step only
-  ``q``, ``l`` and ``u`` change; OSQP warm-starts from the previous solution.
-* :class:`NonlinearTrackingMPC`: multiple shooting, CasADi + IPOPT, warm-started from the
-  shifted previous solution (primal and dual).
+Solvers (scenario ``mpc.solver``; ``auto``: ``daqp`` for a linear model, ``ipopt`` otherwise, the
+default chosen by the measurement in docs/performance.md):
 
-A solve that fails (status not solved, non-finite, or a plan outside ``U``) is data: the result
-carries ``ok=False`` and the plan is the shifted previous plan (the caller counts it).
+* linear models (:mod:`coordinator.mpc.linear`): the condensed QP; its Hessian depends only on
+  the design (``A``, ``B``, ``N``, weights), so one :class:`CondensedQP` is built and factored per
+  design and shared by its agents. ``daqp``: DAQP (exact dual active set, warm-started);
+  ``osqp``: OSQP at ``eps = 1e-10`` (the tight reference). :class:`BatchedLinearMPC` solves all
+  agents of one design at once (vectorized, exact, checked against DAQP).
+* any model (:mod:`coordinator.mpc.nonlinear`): ``ipopt`` (IPOPT on the multiple-shooting NLP,
+  generated C, shifted primal and dual warm start), ``sqp`` (Gauss-Newton SQP to convergence),
+  ``rti`` (one Gauss-Newton step per sample).
+
+Every solver's ``solve(x, t, u_a, previous) -> MpcResult`` takes the previous result from its
+caller (the controller); what else it keeps (duals, working sets) is used only when ``previous``
+is its own last result. A failure is data (:mod:`coordinator.mpc.base`).
 """
 
 from __future__ import annotations
 
-from cmda.models import Box, Model
-from coordinator.governor import Reference
-from coordinator.mpc.base import BOUND_TOL, MpcResult, shift_plan
-from coordinator.mpc.linear import LinearTrackingMPC
-from coordinator.mpc.nonlinear import NonlinearTrackingMPC
+from typing import Any
 
-__all__ = ["BOUND_TOL", "LinearTrackingMPC", "MpcResult", "NonlinearTrackingMPC", "make_mpc", "shift_plan"]
+import numpy as np
+
+from coordinator.mpc.base import (
+    BOUND_TOL,
+    TERMINALS,
+    MpcResult,
+    Terminal,
+    TrackingMPC,
+    fallback,
+    outside,
+    shift,
+    targets,
+)
+from coordinator.mpc.batched import BatchedLinearMPC, BatchResult, solve_box_qp_batch
+from coordinator.mpc.codegen import CodegenError
+from coordinator.mpc.linear import CondensedQP, LinearMPC, build_condensed, condensed_key, lqr_terminal_weight
+from coordinator.mpc.nonlinear import NonlinearMPC
+
+LINEAR_SOLVERS = ("daqp", "osqp")
+NONLINEAR_SOLVERS = ("ipopt", "sqp", "rti")
+SOLVERS = LINEAR_SOLVERS + NONLINEAR_SOLVERS
+
+__all__ = ["BOUND_TOL", "LINEAR_SOLVERS", "NONLINEAR_SOLVERS", "SOLVERS", "TERMINALS", "BatchResult",
+           "BatchedLinearMPC", "CodegenError", "CondensedQP", "LinearMPC", "MpcResult", "NonlinearMPC", "Terminal",
+           "TrackingMPC", "build_condensed", "condensed_key", "fallback", "lqr_terminal_weight", "make_mpc", "outside",
+           "shift", "solve_box_qp_batch", "targets"]
 
 
-def make_mpc(model: Model, ref: Reference, N: int, Q, R, Qf, beta: float, U: Box, max_iter: int = 200):
-    if model.linear:
-        return LinearTrackingMPC(model, ref, N, Q, R, Qf, beta, U)
-    return NonlinearTrackingMPC(model, ref, N, Q, R, Qf, beta, U, max_iter=max_iter)
+def make_mpc(model: Any, ref: Any, U: Any, *, N: int, Q: np.ndarray, R: np.ndarray, Qf: np.ndarray, beta: float,
+             solver: str, terminal: Terminal = "reference", max_iter: int = 200,
+             condensed: CondensedQP | None = None, cache: str | None = None) -> TrackingMPC:
+    """One agent's tracking MPC. ``condensed``: the design's shared QP (linear solvers; built here if None).
+
+    ``terminal`` defaults to ``reference`` here (the runtime's terminal cost so far, docs/reproduction.md)
+    until the scenario chooses it (``mpc.terminal``, issue #9)."""
+    if solver in LINEAR_SOLVERS:
+        if model.A is None:
+            raise ValueError(f"mpc.solver {solver!r} needs a linear model")
+        D = condensed if condensed is not None else build_condensed(model.A, model.B, N, Q, R, Qf, beta)
+        return LinearMPC(D, ref, U, terminal=terminal, qp=solver)  # type: ignore[arg-type]
+    if solver in NONLINEAR_SOLVERS:
+        return NonlinearMPC(model, ref, U, N=N, Q=Q, R=R, Qf=Qf, beta=beta, terminal=terminal,
+                            solver=solver,  # type: ignore[arg-type]
+                            sqp_max_iter=max_iter, ipopt_max_iter=max_iter, cache=cache)
+    raise ValueError(f"solver: expected one of {', '.join(SOLVERS)}, got {solver!r}")

@@ -1,60 +1,87 @@
-"""What both tracking MPCs share: the result type, the shifted candidate and the fallback.
+"""What every tracking MPC shares: the result type, the terminal target, the shifted warm start and
+the defined fallback. Pure numpy.
 
-A solve that fails (status not solved, non-finite, or a plan outside ``U``) is data: the
-result carries ``ok=False`` and the plan is the shifted previous plan (the caller counts it).
+A solve that fails (solver status not success, non-finite, or a plan further than ``BOUND_TOL``
+outside ``U - u^a`` whatever the solver reported) is data: ``ok=False`` and the plan is
+:func:`fallback` (the shifted previous plan clipped to ``U - u^a``); the caller counts it.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal, Protocol
 
 import numpy as np
 
-from cmda.models import Box, Model
-from coordinator.governor import Reference
+BOUND_TOL = 1e-6  # a plan further than this outside U - u^a is a failure, whatever the solver says
+Terminal = Literal["equilibrium", "reference"]
+TERMINALS = ("equilibrium", "reference")
 
-BOUND_TOL = 1e-6
+
+class BoxLike(Protocol):
+    lo: np.ndarray
+    hi: np.ndarray
+
+
+class ReferenceLike(Protocol):
+    x_e: np.ndarray
+    u_e: np.ndarray
+
+    def window(self, t: int, n: int) -> tuple[np.ndarray, np.ndarray]: ...
 
 
 @dataclass(frozen=True)
 class MpcResult:
     u_plan: np.ndarray  # (N, m): u^m_{t|t} .. u^m_{t+N-1|t}
-    x_plan: np.ndarray  # (N+1, d): nominal predicted states
+    x_plan: np.ndarray  # (N+1, d): predicted nominal states (the multiple-shooting nodes for the NMPC)
     ok: bool
     status: str
     solve_ms: float
     iterations: int
 
 
-def shift_plan(u_plan: np.ndarray, x_plan: np.ndarray, u_e: np.ndarray, x_e: np.ndarray):
-    """Drop the first element and append the equilibrium (the standard shifted candidate)."""
-    return np.vstack([u_plan[1:], u_e[None, :]]), np.vstack([x_plan[1:], x_e[None, :]])
+class TrackingMPC(Protocol):
+    """One agent's tracking MPC: the previous result is passed in by the caller (the controller)."""
+
+    def solve(self, x: np.ndarray, t: int, u_a: np.ndarray, previous: MpcResult | None) -> MpcResult: ...
 
 
-class _Base:
-    def __init__(self, model: Model, ref: Reference, N: int, Q: np.ndarray, R: np.ndarray, Qf: np.ndarray,
-                 beta: float, U: Box):
-        self.model, self.ref, self.N = model, ref, N
-        self.Q, self.R, self.Qf, self.beta, self.U = Q, R, beta * Qf, beta, U
-        self.prev: MpcResult | None = None
+def check_terminal(terminal: str) -> None:
+    if terminal not in TERMINALS:
+        raise ValueError(f"terminal: expected 'equilibrium' or 'reference', got {terminal!r}")
 
-    def _fallback(self, status: str, ms: float, x: np.ndarray, u_a: np.ndarray) -> MpcResult:
-        if self.prev is not None:
-            up, xp = shift_plan(self.prev.u_plan, self.prev.x_plan, self.ref.u_e, self.ref.x_e)
-        else:
-            up = np.tile(self.ref.u_e, (self.N, 1))
-            xp = np.tile(x, (self.N + 1, 1))
-        up = np.clip(up, self.U.lo - u_a, self.U.hi - u_a)
-        res = MpcResult(up, xp, False, status, ms, 0)
-        self.prev = res
-        return res
 
-    def _accept(self, up: np.ndarray, xp: np.ndarray, status: str, ms: float, iters: int, u_a: np.ndarray,
-                x: np.ndarray) -> MpcResult:
-        lo, hi = self.U.lo - u_a, self.U.hi - u_a
-        if not np.all(np.isfinite(up)) or np.any(up < lo - BOUND_TOL) or np.any(up > hi + BOUND_TOL):
-            return self._fallback(f"{status} (plan outside U)", ms, x, u_a)
-        up = np.clip(up, lo, hi)  # remove solver-tolerance excursions
-        res = MpcResult(up, xp, True, status, ms, iters)
-        self.prev = res
-        return res
+def shift(a: np.ndarray) -> np.ndarray:
+    """Drop the first row and repeat the last one (the consistent shifted warm start)."""
+    return np.concatenate([a[1:], a[-1:]], axis=0)
+
+
+def targets(ref: ReferenceLike, t: int, N: int, terminal: Terminal) -> tuple[np.ndarray, np.ndarray]:
+    """State targets ``x^r_{t+1..t+N}`` (N, d), the last row replaced by ``x_e`` when
+    ``terminal == "equilibrium"`` (the paper's ``beta ||x_N - x_e||_Qf``), and ``u^r_{t..t+N-1}``."""
+    check_terminal(terminal)
+    xr, ur = ref.window(t, N)
+    xt = np.array(xr[1:], dtype=float)
+    if terminal == "equilibrium":
+        xt[-1] = ref.x_e
+    return xt, np.asarray(ur, dtype=float)
+
+
+def outside(u_plan: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
+    """How far ``u_plan`` lies outside ``[lo, hi]`` (inf when not finite; 0 inside)."""
+    if not np.all(np.isfinite(u_plan)):
+        return float("inf")
+    return float(max(np.max(lo - u_plan, initial=0.0), np.max(u_plan - hi, initial=0.0)))
+
+
+def fallback(previous: MpcResult | None, x: np.ndarray, u_ref: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+             status: str, ms: float, iterations: int = 0) -> MpcResult:
+    """The defined fallback: the shifted previous plan clipped to ``U - u^a`` (no previous plan: the
+    reference inputs clipped, states held at ``x``). ``ok`` is False; ``status`` says why."""
+    if previous is not None:
+        up, xp = shift(previous.u_plan), shift(previous.x_plan)
+        xp[0] = x
+    else:
+        up = np.array(u_ref, dtype=float)
+        xp = np.tile(np.asarray(x, float), (up.shape[0] + 1, 1))
+    return MpcResult(np.clip(up, lo, hi), xp, False, status, ms, iterations)

@@ -1,11 +1,12 @@
-"""Tests for coordinator.mpc (tracking MPC, paper eq. MPC).
+"""Tests for coordinator.mpc: every solver against an independent exact solution (small sizes).
 
-The reference solution is computed independently: the objective of the module docstring,
+The reference solution is computed independently: the objective of the package docstring,
 
-    sum_{i<N} ||x_i - x^r_{t+i}||_Q^2 + ||u_i - u^r_{t+i}||_R^2 + beta ||x_N - x^r_{t+N}||_{Qf}^2,
+    sum_{i<N} ||x_i - x^r_{t+i}||_Q^2 + ||u_i - u^r_{t+i}||_R^2 + beta ||x_N - x_T||_{Qf}^2,
+    x_T = x_e (terminal "equilibrium") or x^r_{t+N} ("reference"),
 
 is evaluated by forward simulation and minimised exactly under the input bounds ``U - u^a``
-(see :func:`reference_solution`).
+(see :func:`reference_solution`; the stage-0 state term is a constant and does not matter).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ B_WR = np.array([[0.0], [0.05]])
 Q_WR, R_WR = np.eye(2), np.array([[0.1]])
 U_WR = Box(np.array([-60.0]), np.array([60.0]))
 N_GOV, N_MPC = 100, 20
+TERMINALS = ("equilibrium", "reference")
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +42,11 @@ def wr():
     return model, ref, P
 
 
-def reference_solution(model, ref, N, Q, R, Qf, beta, U, x, t, u_a):
+def linear(model, ref, N, P, beta, solver="daqp", terminal="equilibrium"):
+    return MPC.make_mpc(model, ref, U_WR, N=N, Q=Q_WR, R=R_WR, Qf=P, beta=beta, solver=solver, terminal=terminal)
+
+
+def reference_solution(model, ref, N, Q, R, Qf, beta, U, x, t, u_a, terminal):
     """Exact minimiser of the docstring objective over the box ``U - u^a`` (linear models only).
 
     The objective is evaluated by forward simulation only. Being quadratic, it is recovered as
@@ -49,6 +55,7 @@ def reference_solution(model, ref, N, Q, R, Qf, beta, U, x, t, u_a):
     (``H = L L'``, BVLS active-set method).
     """
     xr, ur = ref.window(t, N)
+    x_T = ref.x_e if terminal == "equilibrium" else xr[N]
 
     def cost(z):
         u = np.asarray(z, float).reshape(N, model.m)
@@ -57,7 +64,7 @@ def reference_solution(model, ref, N, Q, R, Qf, beta, U, x, t, u_a):
             dx, du = xi - xr[i], u[i] - ur[i]
             J += dx @ Q @ dx + du @ R @ du
             xi = model.step(xi, u[i])
-        dN = xi - xr[N]  # x^r_{t+N} (x_e once t + N >= N_gov)
+        dN = xi - x_T
         return J + beta * dN @ Qf @ dN
 
     n = N * model.m
@@ -87,18 +94,21 @@ def check_plan(model, res: MPC.MpcResult, x, U: Box, u_a, N, tol=1e-6):
 # --------------------------------------------------------------------------- linear vs independent solution
 
 
+@pytest.mark.parametrize("solver", MPC.LINEAR_SOLVERS)
+@pytest.mark.parametrize("terminal", TERMINALS)
 @pytest.mark.parametrize("t, dx, u_a", [
-    (85, np.array([4.0, -3.0]), np.array([0.0])),    # t + N >= N_gov: x^r_{t+N} = x_e
-    (90, np.array([-6.0, 5.0]), np.array([-58.0])),  # lower bound u^m >= -2 active
+    (0, np.array([0.0, 0.0]), np.array([0.0])),       # start of the reference: x^r_{t+N} != x_e
+    (40, np.array([4.0, -3.0]), np.array([0.0])),
+    (90, np.array([-6.0, 5.0]), np.array([-58.0])),   # lower bound u^m >= -2 active
     (120, np.array([10.0, 10.0]), np.array([-55.0])),  # beyond the reference, lower bound active
 ])
-def test_linear_mpc_matches_independent_solution_late(wr, t, dx, u_a):
+def test_linear_mpc_matches_independent_solution(wr, solver, terminal, t, dx, u_a):
     model, ref, P = wr
-    mpc = MPC.LinearTrackingMPC(model, ref, N_MPC, Q_WR, R_WR, P, 1.0, U_WR)
+    mpc = linear(model, ref, N_MPC, P, 1.0, solver, terminal)
     x = ref.x_at(t) + dx
-    res = mpc.solve(x, t, u_a)
+    res = mpc.solve(x, t, u_a, None)
     assert res.ok, res.status
-    u_ind, J_ind, cost = reference_solution(model, ref, N_MPC, Q_WR, R_WR, P, 1.0, U_WR, x, t, u_a)
+    u_ind, J_ind, cost = reference_solution(model, ref, N_MPC, Q_WR, R_WR, P, 1.0, U_WR, x, t, u_a, terminal)
     assert cost(res.u_plan.reshape(-1)) <= J_ind + 1e-7 * (1 + abs(J_ind))
     np.testing.assert_allclose(res.u_plan, u_ind, atol=1e-5)
     check_plan(model, res, x, U_WR, u_a, N_MPC)
@@ -106,19 +116,22 @@ def test_linear_mpc_matches_independent_solution_late(wr, t, dx, u_a):
         assert np.any(np.isclose(res.u_plan + u_a, U_WR.hi)) or np.any(np.isclose(res.u_plan + u_a, U_WR.lo))
 
 
-def test_linear_mpc_matches_independent_solution_early(wr):
+def test_terminal_options_differ_early_and_agree_late(wr):
+    """Before t + N reaches the governor horizon the two terminal costs are different problems."""
     model, ref, P = wr
     x = ref.x_at(0)
-    res = MPC.LinearTrackingMPC(model, ref, N_MPC, Q_WR, R_WR, P, 1.0, U_WR).solve(x, 0, np.zeros(1))
-    u_ind, _, _ = reference_solution(model, ref, N_MPC, Q_WR, R_WR, P, 1.0, U_WR, x, 0, np.zeros(1))
-    np.testing.assert_allclose(res.u_plan, u_ind, atol=1e-5)
+    a = linear(model, ref, N_MPC, P, 1.0, terminal="equilibrium").solve(x, 0, np.zeros(1), None)
+    b = linear(model, ref, N_MPC, P, 1.0, terminal="reference").solve(x, 0, np.zeros(1), None)
+    assert np.max(np.abs(a.u_plan - b.u_plan)) > 1e-3
+    late = [linear(model, ref, N_MPC, P, 1.0, terminal=k).solve(x, N_GOV, np.zeros(1), None) for k in TERMINALS]
+    np.testing.assert_allclose(late[0].u_plan, late[1].u_plan, atol=1e-10)
 
 
 def test_linear_mpc_beta_scales_terminal_weight(wr):
     model, ref, P = wr
     x, t, u_a = np.array([3.0, 2.0]), 150, np.zeros(1)
-    res = MPC.LinearTrackingMPC(model, ref, 10, Q_WR, R_WR, P, 25.0, U_WR).solve(x, t, u_a)
-    u_ind, _, _ = reference_solution(model, ref, 10, Q_WR, R_WR, P, 25.0, U_WR, x, t, u_a)
+    res = linear(model, ref, 10, P, 25.0).solve(x, t, u_a, None)
+    u_ind, _, _ = reference_solution(model, ref, 10, Q_WR, R_WR, P, 25.0, U_WR, x, t, u_a, "equilibrium")
     np.testing.assert_allclose(res.u_plan, u_ind, atol=1e-5)
 
 
@@ -128,175 +141,132 @@ def test_linear_mpc_beta_scales_terminal_weight(wr):
 @settings(max_examples=60, deadline=None)
 def test_linear_plan_respects_U_with_adaptive_component(wr, x, u_a, t):
     model, ref, P = wr
-    mpc = MPC.LinearTrackingMPC(model, ref, N_MPC, Q_WR, R_WR, P, 1.0, U_WR)
-    res = mpc.solve(x, t, u_a)
+    res = linear(model, ref, N_MPC, P, 1.0).solve(x, t, u_a, None)
     assert res.ok, res.status
     check_plan(model, res, x, U_WR, u_a, N_MPC)
 
 
-# --------------------------------------------------------------------------- linear: failures
-
-
-def test_linear_failed_solve_without_previous_plan_gives_equilibrium_plan(wr):
+def test_warm_started_daqp_equals_cold(wr):
+    """The previous result (DAQP's working set inside) changes the work, not the answer."""
     model, ref, P = wr
-    mpc = MPC.LinearTrackingMPC(model, ref, N_MPC, Q_WR, R_WR, P, 1.0, U_WR, max_iter=1)
+    warm, cold = linear(model, ref, N_MPC, P, 1.0), linear(model, ref, N_MPC, P, 1.0)
+    x, prev = ref.x_at(0), None
+    for t in range(30):
+        u_a = np.array([40.0 * np.sin(t)])
+        prev = warm.solve(x, t, u_a, prev)
+        c = cold.solve(x, t, u_a, None)
+        np.testing.assert_allclose(prev.u_plan, c.u_plan, atol=1e-9)
+        x = model.step(x, prev.u_plan[0])
+
+
+def test_shared_condensed_qp_is_one_object_per_design():
+    """Both wing-rock agents have the same model and weights: one condensed QP (H factored once)."""
+    from pathlib import Path
+
+    from cmda.scenario.load import load_experiment
+    from coordinator.controller import controllers
+    from coordinator.design import design_all
+
+    exp = load_experiment(str(Path(__file__).resolve().parents[3] / "scenarios" / "wingrock.yaml"))
+    ctrls = controllers(design_all(exp))
+    a1, a2 = ctrls["a1"], ctrls["a2"]
+    assert a1.condensed is not None and a1.condensed is a2.condensed
+    assert a1.agent.mpc.solver == "daqp"
+    j1, j2 = a1.join(exp.agent("a1").x0), a2.join(exp.agent("a2").x0)
+    assert j1.mpc.design is j2.mpc.design is a1.condensed
+
+
+# --------------------------------------------------------------------------- failures
+
+
+class _Lying:
+    """A QP back end that reports success with a plan far outside U."""
+
+    def update(self, **k):
+        pass
+
+    def solve(self):
+        return np.full(N_MPC, 500.0), 0.0, 1, {"iterations": 1}
+
+
+class _Failing:
+    def update(self, **k):
+        pass
+
+    def solve(self):
+        return np.zeros(N_MPC), 0.0, -3, {"iterations": 7}
+
+
+def test_linear_success_outside_U_is_a_failure_with_the_shifted_previous_plan(wr, monkeypatch):
+    model, ref, P = wr
+    mpc = linear(model, ref, N_MPC, P, 1.0)
+    x = np.array([-10.0, 6.0])
+    good = mpc.solve(x, 0, np.zeros(1), None)
+    assert good.ok and np.max(np.abs(good.u_plan)) > 1.0
+    monkeypatch.setattr(mpc, "_m", _Lying())
+    u_a = np.array([59.0])
+    bad = mpc.solve(good.x_plan[1], 1, u_a, good)
+    assert not bad.ok and "outside U" in bad.status
+    np.testing.assert_allclose(bad.u_plan, np.clip(MPC.shift(good.u_plan), U_WR.lo - u_a, U_WR.hi - u_a))
+    np.testing.assert_allclose(bad.x_plan[1:-1], good.x_plan[2:])
+    np.testing.assert_allclose(bad.x_plan[0], good.x_plan[1])
+    bad2 = mpc.solve(bad.x_plan[1], 2, u_a, bad)  # a second failure shifts again
+    assert not bad2.ok
+    np.testing.assert_allclose(bad2.u_plan[:-2], np.clip(good.u_plan[2:], -np.inf, 1.0))
+
+
+def test_linear_failed_first_solve_gives_the_clipped_reference(wr, monkeypatch):
+    model, ref, P = wr
+    mpc = linear(model, ref, N_MPC, P, 1.0)
+    monkeypatch.setattr(mpc, "_m", _Failing())
     x, u_a = np.array([-10.0, 6.0]), np.array([59.5])
-    res = mpc.solve(x, 0, u_a)
-    assert not res.ok
-    np.testing.assert_array_equal(res.u_plan, np.tile(np.clip(ref.u_e, U_WR.lo - u_a, U_WR.hi - u_a), (N_MPC, 1)))
+    res = mpc.solve(x, 0, u_a, None)
+    assert not res.ok and "daqp -3" in res.status
+    _, ur = ref.window(0, N_MPC)
+    np.testing.assert_array_equal(res.u_plan, np.clip(ur, U_WR.lo - u_a, U_WR.hi - u_a))
     np.testing.assert_array_equal(res.x_plan, np.tile(x, (N_MPC + 1, 1)))
 
 
-class _FailedOsqp:
-    class info:  # noqa: N801 - mimics the OSQP result structure
-        status = "primal infeasible (forced)"
-        status_val = -3
-        iter = 0
-
-    x = None
+# --------------------------------------------------------------------------- nonlinear solvers, linear model
 
 
-def test_linear_failed_solve_falls_back_to_shifted_previous_plan(wr, monkeypatch):
+@pytest.mark.parametrize("solver", MPC.NONLINEAR_SOLVERS)
+@pytest.mark.parametrize("terminal", TERMINALS)
+def test_nonlinear_solvers_on_linear_model_match_independent_solution(wr, solver, terminal):
+    """Same QP through the NMPC paths (checks each formulation, early t included; rti iterates to
+    convergence from a cold start)."""
     model, ref, P = wr
-    mpc = MPC.LinearTrackingMPC(model, ref, N_MPC, Q_WR, R_WR, P, 1.0, U_WR)
-    x = np.array([-10.0, 6.0])
-    good = mpc.solve(x, 0, np.zeros(1))
-    assert good.ok
-    monkeypatch.setattr(mpc._solver, "solve", lambda *a, **k: _FailedOsqp())
-    u_a = np.array([1.0])
-    bad = mpc.solve(good.x_plan[1], 1, u_a)
-    assert not bad.ok
-    assert "forced" in bad.status
-    np.testing.assert_allclose(bad.u_plan[:-1], good.u_plan[1:])
-    np.testing.assert_allclose(bad.u_plan[-1], ref.u_e)
-    np.testing.assert_allclose(bad.x_plan[:-1], good.x_plan[1:])
-    np.testing.assert_allclose(bad.x_plan[-1], ref.x_e)
-    bad2 = mpc.solve(bad.x_plan[1], 2, u_a)  # a second failure shifts again
-    assert not bad2.ok
-    np.testing.assert_allclose(bad2.u_plan[:-2], good.u_plan[2:])
-
-
-def test_linear_fallback_plan_is_clipped_to_the_new_adaptive_component(wr, monkeypatch):
-    model, ref, P = wr
-    mpc = MPC.LinearTrackingMPC(model, ref, N_MPC, Q_WR, R_WR, P, 1.0, U_WR)
-    good = mpc.solve(np.array([-10.0, 6.0]), 0, np.zeros(1))
-    assert np.max(np.abs(good.u_plan)) > 1.0
-    monkeypatch.setattr(mpc._solver, "solve", lambda *a, **k: _FailedOsqp())
-    u_a = np.array([59.0])
-    bad = mpc.solve(good.x_plan[1], 1, u_a)
-    assert np.all(bad.u_plan + u_a <= U_WR.hi + 1e-12) and np.all(bad.u_plan + u_a >= U_WR.lo - 1e-12)
-
-
-# --------------------------------------------------------------------------- nonlinear
-
-
-def test_nonlinear_mpc_on_linear_model_matches_independent_solution(wr):
-    """Same QP through the IPOPT path (checks the multiple-shooting formulation, early t included)."""
-    model, ref, P = wr
-    mpc = MPC.NonlinearTrackingMPC(model, ref, 10, Q_WR, R_WR, P, 1.0, U_WR)
+    mpc = linear(model, ref, 10, P, 1.0, solver, terminal)
     for t, x, u_a in [(0, ref.x_at(0), np.zeros(1)), (1, ref.x_at(1) + [0.5, -0.5], np.array([55.0])),
                       (95, np.array([2.0, 1.0]), np.array([-3.0]))]:
-        res = mpc.solve(x, t, u_a)
+        res = mpc.solve(x, t, u_a, None)
         assert res.ok, res.status
-        u_ind, _, _ = reference_solution(model, ref, 10, Q_WR, R_WR, P, 1.0, U_WR, x, t, u_a)
+        u_ind, _, _ = reference_solution(model, ref, 10, Q_WR, R_WR, P, 1.0, U_WR, x, t, u_a, terminal)
         np.testing.assert_allclose(res.u_plan, u_ind, atol=1e-5)
         check_plan(model, res, x, U_WR, u_a, 10)
 
 
-def test_linear_and_nonlinear_mpc_agree_when_reference_has_ended(wr):
+def test_make_mpc_dispatch_and_bad_names(wr):
     model, ref, P = wr
-    lin = MPC.LinearTrackingMPC(model, ref, 10, Q_WR, R_WR, P, 2.0, U_WR)
-    nl = MPC.NonlinearTrackingMPC(model, ref, 10, Q_WR, R_WR, P, 2.0, U_WR)
-    x, u_a = np.array([5.0, -4.0]), np.array([10.0])
-    a, b = lin.solve(x, 105, u_a), nl.solve(x, 105, u_a)
-    np.testing.assert_allclose(a.u_plan, b.u_plan, atol=1e-5)
-    np.testing.assert_allclose(a.x_plan, b.x_plan, atol=1e-5)
+    assert isinstance(linear(model, ref, 5, P, 1.0, "daqp"), MPC.LinearMPC)
+    assert isinstance(linear(model, ref, 5, P, 1.0, "osqp"), MPC.LinearMPC)
+    assert isinstance(linear(model, ref, 5, P, 1.0, "rti"), MPC.NonlinearMPC)
+    with pytest.raises(ValueError, match="solver"):
+        linear(model, ref, 5, P, 1.0, "newton")
+    with pytest.raises(ValueError, match="terminal"):
+        linear(model, ref, 5, P, 1.0, "daqp", "free")
+    cstr = M.cstr_model(0.5)
+    with pytest.raises(ValueError, match="linear model"):
+        MPC.make_mpc(cstr, ref, U_WR, N=5, Q=np.eye(2), R=np.eye(1), Qf=np.eye(2), beta=1.0, solver="daqp")
 
 
-CSTR_XE = np.array([0.2632, 0.6519])
-CSTR_UE = np.array([0.7583])
-CSTR_X0 = np.array([0.9831, 0.3918])
-CSTR_U = Box(np.array([0.0]), np.array([2.0]))
-
-
-@pytest.fixture(scope="module")
-def cstr():
-    """A nominal trajectory from x0 under a decaying input (any nominal trajectory is a valid reference)."""
-    model = M.cstr_model(0.5)
-    n = 60
-    us = np.array([[CSTR_UE[0] + 0.5 * np.exp(-0.1 * i)] for i in range(n)])
-    xs = [CSTR_X0]
-    for u in us:
-        xs.append(model.step(xs[-1], u))
-    ref = G.Reference(np.array(xs), us, CSTR_XE, CSTR_UE, 0.0, 0.0, "test")
-    return model, ref
-
-
-def test_nonlinear_cstr_plan_follows_nominal_model(cstr):
-    model, ref = cstr
-    N = 40
-    mpc = MPC.NonlinearTrackingMPC(model, ref, N, 0.5 * np.eye(2), 0.5 * np.eye(1), 1e5 * np.eye(2), 1.0, CSTR_U)
-    x = CSTR_X0.copy()
-    for t, u_a in enumerate([np.array([0.3]), np.array([-0.2]), np.array([1.9])]):
-        res = mpc.solve(x, t, u_a)
-        assert res.ok, res.status
-        check_plan(model, res, x, CSTR_U, u_a, N)
-        x = res.x_plan[1]
-
-
-def test_nonlinear_failed_first_solve(cstr):
-    model, ref = cstr
-    mpc = MPC.NonlinearTrackingMPC(model, ref, 20, 0.5 * np.eye(2), 0.5 * np.eye(1), 1e5 * np.eye(2), 1.0, CSTR_U,
-                                   max_iter=1)
-    u_a = np.array([1.5])
-    res = mpc.solve(CSTR_X0, 0, u_a)
-    assert not res.ok
-    np.testing.assert_allclose(res.u_plan, np.tile(np.clip(CSTR_UE, CSTR_U.lo - u_a, CSTR_U.hi - u_a), (20, 1)))
-    np.testing.assert_allclose(res.x_plan, np.tile(CSTR_X0, (21, 1)))
-
-
-class _FailingSolver:
-    """Wraps a CasADi nlpsol and reports failure (IPOPT's own answer is discarded)."""
-
-    def __init__(self, inner):
-        self.inner = inner
-
-    def __call__(self, **kw):
-        return self.inner(**kw)
-
-    def stats(self):
-        return {"success": False, "return_status": "Maximum_Iterations_Exceeded (forced)"}
-
-
-def test_nonlinear_failed_solve_falls_back_to_shifted_previous_plan(cstr, monkeypatch):
-    model, ref = cstr
-    N = 20
-    mpc = MPC.NonlinearTrackingMPC(model, ref, N, 0.5 * np.eye(2), 0.5 * np.eye(1), 1e5 * np.eye(2), 1.0, CSTR_U)
-    good = mpc.solve(CSTR_X0, 0, np.zeros(1))
-    assert good.ok
-    monkeypatch.setattr(mpc, "_S", _FailingSolver(mpc._S))
-    bad = mpc.solve(good.x_plan[1], 1, np.zeros(1))
-    assert not bad.ok and "forced" in bad.status
-    np.testing.assert_allclose(bad.u_plan, np.vstack([good.u_plan[1:], CSTR_UE[None]]))
-    np.testing.assert_allclose(bad.x_plan, np.vstack([good.x_plan[1:], CSTR_XE[None]]))
-    # recovery: the next successful solve is ok again (failures are counted by the caller, from ok)
-    monkeypatch.setattr(mpc, "_S", mpc._S.inner)
-    again = mpc.solve(bad.x_plan[1], 2, np.zeros(1))
-    assert again.ok
-    check_plan(model, again, bad.x_plan[1], CSTR_U, np.zeros(1), N)
-
-
-def test_shift_plan():
+def test_shift_and_targets(wr):
+    _, ref, _ = wr
     u = np.array([[1.0], [2.0], [3.0]])
-    x = np.arange(8.0).reshape(4, 2)
-    up, xp = MPC.shift_plan(u, x, np.array([9.0]), np.array([7.0, 8.0]))
-    np.testing.assert_array_equal(up, [[2.0], [3.0], [9.0]])
-    np.testing.assert_array_equal(xp, [[2.0, 3.0], [4.0, 5.0], [6.0, 7.0], [7.0, 8.0]])
-
-
-def test_make_mpc_dispatch(wr, cstr):
-    model, ref, P = wr
-    assert isinstance(MPC.make_mpc(model, ref, 5, Q_WR, R_WR, P, 1.0, U_WR), MPC.LinearTrackingMPC)
-    cm, cref = cstr
-    assert isinstance(MPC.make_mpc(cm, cref, 5, 0.5 * np.eye(2), 0.5 * np.eye(1), np.eye(2), 1.0, CSTR_U),
-                      MPC.NonlinearTrackingMPC)
+    np.testing.assert_array_equal(MPC.shift(u), [[2.0], [3.0], [3.0]])
+    xe, _ = MPC.targets(ref, 0, 5, "equilibrium")
+    xr, ur = MPC.targets(ref, 0, 5, "reference")
+    np.testing.assert_array_equal(xr, ref.x[1:6])
+    np.testing.assert_array_equal(xe[:-1], xr[:-1])
+    np.testing.assert_array_equal(xe[-1], ref.x_e)
+    np.testing.assert_array_equal(ur, ref.u[:5])

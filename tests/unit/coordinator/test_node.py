@@ -102,13 +102,18 @@ def test_serves_an_observation_with_a_command(exp, designs):
     assert list(arr["a1/steps"]) == [0, 1] and arr["a2/steps"].size == 0 and arr["a2/gov_x"].shape[0] == 0
 
 
-class _FailedOsqp:
-    class info:  # noqa: N801 - mimics the OSQP result structure
-        status = "primal infeasible (forced)"
-        status_val = -3
-        iter = 0
+class _FailedDaqp:
+    """DAQP's answer replaced by a failure flag (the linear MPC's QP back end)."""
 
-    x = None
+    def __init__(self, inner):
+        self.inner = inner
+
+    def update(self, **k):
+        self.inner.update(**k)
+
+    def solve(self):
+        u, f, _, info = self.inner.solve()
+        return u, f, -3, info
 
 
 def test_mpc_failures_are_counted_once_from_ok(exp, designs):
@@ -118,12 +123,12 @@ def test_mpc_failures_are_counted_once_from_ok(exp, designs):
     s.step()
     joined = s.coord.served["a1"].joined
     assert isinstance(joined, Joined)
-    real = joined.mpc._solver.solve
-    joined.mpc._solver.solve = lambda *a, **k: _FailedOsqp()
+    real = joined.mpc._m
+    joined.mpc._m = _FailedDaqp(real)
     a1.observe(1)
     a1.observe(2)
     s.step()
-    joined.mpc._solver.solve = real
+    joined.mpc._m = real
     a1.observe(3)
     s.step()
     assert [c.ok for c in a1.commands()] == [True, False, False, True]
@@ -136,11 +141,13 @@ def test_join_returns_a_value_and_command_needs_it(exp, designs):
     ctrl = AgentController(designs["a1"])
     joined = ctrl.join(exp.agent("a1").x0)
     assert isinstance(joined, Joined) and joined.ref.x.shape[1] == 2
-    plan = ctrl.command(joined, 0, exp.agent("a1").x0, np.zeros(1))
+    plan = ctrl.command(joined, 0, exp.agent("a1").x0, np.zeros(1), None)
     assert plan.result.ok
+    again = ctrl.command(joined, 1, plan.result.x_plan[1], np.zeros(1), plan.result)  # the previous result back
+    assert again.result.ok
     np.testing.assert_array_equal(plan.x_ref, joined.ref.x_at(0))
     with pytest.raises(TypeError):
-        ctrl.command(0, exp.agent("a1").x0, np.zeros(1))  # type: ignore[call-arg]
+        ctrl.command(0, exp.agent("a1").x0, np.zeros(1), None)  # type: ignore[call-arg]
 
 
 def test_liveliness_and_done(exp, designs):

@@ -297,3 +297,19 @@ def test_unknown_agent_lookup():
     exp = load_experiment(DATA / "valid-wingrock.yaml")
     with pytest.raises(KeyError, match="a3"):
         exp.agent("a3")
+
+
+def test_mpc_solver_auto_resolves_by_model_and_linear_solvers_need_a_linear_model():
+    exp = parse_experiment(copy.deepcopy(BASE), "x.yaml")
+    assert {a.mpc.solver for a in exp.agents} == {"daqp"}  # auto, linear model
+    data = copy.deepcopy(BASE)
+    data.setdefault("mpc", {})["solver"] = "osqp"
+    assert {a.mpc.solver for a in parse_experiment(data, "x.yaml").agents} == {"osqp"}
+    cstr = yaml.safe_load((HERE.parents[3] / "scenarios" / "cstr.yaml").read_text())
+    assert {a.mpc.solver for a in parse_experiment(copy.deepcopy(cstr), "c.yaml").agents} == {"ipopt"}
+    cstr.setdefault("mpc", {})["solver"] = "daqp"
+    with pytest.raises(ScenarioError) as info:
+        parse_experiment(cstr, "c.yaml")
+    assert info.value.path == "mpc.solver"
+    e = _err(lambda d: d.setdefault("mpc", {}).update(solver="cplex"))
+    assert e.path == "mpc.solver", e.path

@@ -1,0 +1,204 @@
+"""NonlinearMPC on the CSTR: every option against a tight IPOPT solve; failures; RTI's closed loop vs IPOPT's.
+
+Small sizes (N = 12). The generated C goes to the user's cache (``coordinator.mpc.codegen``), so a
+second run of these tests compiles nothing.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cmda import models as M
+from cmda.models import Box
+from coordinator.governor import Reference
+from coordinator.mpc import MpcResult, NonlinearMPC, shift
+
+X_E = np.array([0.2632, 0.6519])
+U_E = np.array([0.7583])
+U_CSTR = Box(np.array([0.0]), np.array([2.0]))
+N = 12
+W = {"N": N, "Q": 0.5 * np.eye(2), "R": 0.5 * np.eye(1), "Qf": 1e5 * np.eye(2), "beta": 1.0}
+X0 = np.array([0.33, 0.60])
+
+
+@pytest.fixture(scope="module")
+def cstr():
+    return M.cstr_model(0.5)
+
+
+@pytest.fixture(scope="module")
+def cstr_ref(cstr):
+    """A feasible nominal reference from near the equilibrium towards it (30 steps)."""
+    u = np.clip(U_E + 0.3 * np.exp(-np.arange(30) / 8.0), 0.0, 2.0)[:, None]
+    xs = [np.array([0.30, 0.62])]
+    for k in range(30):
+        xs.append(cstr.step(xs[-1], u[k]))
+    return Reference(np.array(xs), u, X_E, U_E, 0.0, 0.0, "test")
+
+
+def make(model, ref, **kw):
+    return NonlinearMPC(model, ref, U_CSTR, **W, **kw)
+
+
+@pytest.fixture(scope="module")
+def exact(cstr, cstr_ref):
+    return {term: make(cstr, cstr_ref, solver="ipopt", ipopt_tol=1e-12, terminal=term, compile=False)
+            for term in ("equilibrium", "reference")}
+
+
+@pytest.mark.parametrize("terminal", ["equilibrium", "reference"])
+@pytest.mark.parametrize("opts", [{"solver": "rti"}, {"solver": "sqp"}, {"solver": "sqp", "compile": False},
+                                  {"solver": "ipopt"}])
+def test_every_option_matches_tight_ipopt(cstr, cstr_ref, exact, terminal, opts):
+    """From a cold start every option converges (rti iterates on its first call): same plan as IPOPT 1e-12."""
+    mpc = make(cstr, cstr_ref, terminal=terminal, **opts)
+    for t, ua in ((0, 0.0), (3, 0.4), (7, -0.3)):
+        u_a = np.array([ua])
+        r = mpc.solve(X0, t, u_a, None)
+        e = exact[terminal].solve(X0, t, u_a, None)
+        assert r.ok and e.ok, (r.status, e.status)
+        assert r.u_plan.shape == (N, 1) and r.x_plan.shape == (N + 1, 2)
+        assert np.all(r.u_plan >= U_CSTR.lo - u_a - 1e-9) and np.all(r.u_plan <= U_CSTR.hi - u_a + 1e-9)
+        assert np.max(np.abs(r.u_plan - e.u_plan)) < 1e-4, (opts, terminal, t, r.status)
+        assert np.max(np.abs(r.x_plan - e.x_plan)) < 1e-5
+
+
+@pytest.mark.parametrize("terminal", ["equilibrium", "reference"])
+def test_qrqp_is_exact_or_reports_failure(cstr, cstr_ref, exact, terminal):
+    """qrqp has returned "success" with a step 3.06 outside its bounds here (equilibrium, t = 0): the
+    plan must then be flagged (ok=False, "outside U"), never returned as a success. Otherwise exact."""
+    mpc = make(cstr, cstr_ref, terminal=terminal, solver="rti", qp="qrqp")
+    for t, ua in ((0, 0.0), (3, 0.4), (7, -0.3)):
+        u_a = np.array([ua])
+        r = mpc.solve(X0, t, u_a, None)
+        if r.ok:
+            e = exact[terminal].solve(X0, t, u_a, None)
+            assert np.max(np.abs(r.u_plan - e.u_plan)) < 1e-4, (terminal, t, r.status)
+        else:
+            assert "outside U" in r.status, r.status
+            assert np.all(r.u_plan >= U_CSTR.lo - u_a) and np.all(r.u_plan <= U_CSTR.hi - u_a)
+
+
+def test_terminal_options_differ(exact):
+    a = exact["equilibrium"].solve(X0, 0, np.zeros(1), None)
+    b = exact["reference"].solve(X0, 0, np.zeros(1), None)
+    assert np.max(np.abs(a.x_plan[-1] - b.x_plan[-1])) > 1e-3
+
+
+def test_rti_warm_step_is_one_iteration_and_near_sqp(cstr, cstr_ref):
+    rti = make(cstr, cstr_ref, solver="rti")
+    sqp = make(cstr, cstr_ref, solver="sqp")
+    r0 = rti.solve(X0, 0, np.zeros(1), None)
+    x1 = cstr.step(X0, r0.u_plan[0]) + np.array([1e-3, -1e-3])
+    r1 = rti.solve(x1, 1, np.array([0.05]), r0)
+    s1 = sqp.solve(x1, 1, np.array([0.05]), r0)
+    assert r1.ok and r1.iterations == 1 and r1.status.startswith("rti")
+    assert np.max(np.abs(r1.u_plan - s1.u_plan)) < 5e-2  # one GN step from a slightly perturbed start
+
+
+@pytest.mark.parametrize("solver", ["rti", "ipopt"])
+def test_plan_outside_U_reported_as_success_is_a_failure(cstr, cstr_ref, monkeypatch, solver):
+    """A solver that reports success with a plan outside U (qrqp has been seen to) gives ok=False + fallback."""
+    mpc = make(cstr, cstr_ref, solver=solver)
+    prev = mpc.solve(X0, 0, np.zeros(1), None)
+    assert prev.ok
+    inner = "_gn" if solver == "rti" else "_ipopt"
+    real = getattr(mpc, inner)
+
+    def lying(*a):
+        up, xp, status, it, ok = real(*a)
+        up = up.copy()
+        up[3] += 5.0  # far beyond hi - u_a, status still "success"
+        return up, xp, status, it, ok
+
+    monkeypatch.setattr(mpc, inner, lying)
+    u_a = np.array([0.2])
+    r = mpc.solve(X0, 1, u_a, prev)
+    assert not r.ok and "outside U" in r.status, r.status
+    np.testing.assert_allclose(r.u_plan, np.clip(shift(prev.u_plan), U_CSTR.lo - u_a, U_CSTR.hi - u_a))
+
+
+def test_fallback_without_previous_and_solver_error(cstr, cstr_ref, monkeypatch):
+    mpc = make(cstr, cstr_ref, solver="sqp")
+
+    def boom(*a, **k):
+        raise RuntimeError("QP failed (daqp -1)")
+
+    monkeypatch.setattr(mpc, "_qp", boom)
+    u_a = np.array([1.5])
+    r = mpc.solve(X0, 0, u_a, None)
+    assert not r.ok and "QP failed" in r.status
+    _, ur = cstr_ref.window(0, N)
+    np.testing.assert_allclose(r.u_plan, np.clip(ur, -1.5, 0.5))
+    np.testing.assert_allclose(r.x_plan, np.tile(X0, (N + 1, 1)))
+
+
+def test_ipopt_failure_is_data_and_recovers(cstr, cstr_ref):
+    mpc = make(cstr, cstr_ref, solver="ipopt", ipopt_max_iter=1)
+    r = mpc.solve(np.array([0.9831, 0.3918]), 0, np.array([1.5]), None)
+    assert not r.ok and "ipopt" in r.status
+    ok = make(cstr, cstr_ref, solver="ipopt").solve(r.x_plan[0], 1, np.zeros(1), r)  # a failed previous is fine
+    assert ok.ok
+
+
+def test_ipopt_duals_only_from_own_previous(cstr, cstr_ref):
+    mpc = make(cstr, cstr_ref, solver="ipopt")
+    r0 = mpc.solve(X0, 0, np.zeros(1), None)
+    assert mpc._lam_g is not None
+    r1 = mpc.solve(X0, 1, np.zeros(1), r0)
+    assert r1.ok and mpc.used_dual_warm_start
+    foreign = MpcResult(r1.u_plan.copy(), r1.x_plan.copy(), True, "x", 0.0, 0)
+    r2 = mpc.solve(X0, 2, np.zeros(1), foreign)  # not ours: primal warm start only
+    assert r2.ok and not mpc.used_dual_warm_start
+    np.testing.assert_allclose(r2.u_plan, mpc.solve(X0, 2, np.zeros(1), None).u_plan, atol=1e-4)
+
+
+def test_bad_options_are_rejected(cstr, cstr_ref):
+    for kw in ({"solver": "newton"}, {"qp": "osqp"}, {"terminal": "free"}):
+        with pytest.raises(ValueError):
+            NonlinearMPC(cstr, cstr_ref, U_CSTR, **W, **kw)
+
+
+def test_missing_compiler_falls_back_to_casadi(cstr, cstr_ref, monkeypatch, tmp_path):
+    monkeypatch.setenv("CMDA_CC", "no-such-cc-for-cmda")
+    mpc = NonlinearMPC(cstr, cstr_ref, U_CSTR, solver="rti", cache=str(tmp_path), **W)
+    assert mpc.codegen_error and "not found" in mpc.codegen_error and mpc.cache_path is None
+    ref = make(cstr, cstr_ref, solver="rti")
+    np.testing.assert_allclose(mpc.solve(X0, 0, np.zeros(1), None).u_plan, ref.solve(X0, 0, np.zeros(1), None).u_plan,
+                               atol=1e-9)
+
+
+def closed_loop(mpc, model, x0, steps, W_dist=0.02, Gamma=1.5, eps=0.1):
+    """Plant = nominal model + matched disturbance ``W sin t``; the agent's adaptive law with the applied
+    nominal part (issue 9): ``ut = g(x, u - u^a)^+ (x+ - F(x, u - u^a))``. Returns states and cost terms."""
+    x, K, prev = np.asarray(x0, float), 0.0, None
+    xs, cost = [x], 0.0
+    for t in range(steps):
+        phi = np.sin(t * model.dt)
+        u_a = np.array([K * phi])
+        prev = mpc.solve(x, t, u_a, prev)
+        assert prev.ok, (t, prev.status)
+        u = np.clip(prev.u_plan[0] + u_a, U_CSTR.lo, U_CSTR.hi)
+        x_next = model.step(x, u + W_dist * phi)
+        u_eff = u - u_a
+        ut = np.linalg.pinv(model.input_jacobian(x, u_eff)) @ (x_next - model.step(x, u_eff))
+        K = K - Gamma * float(ut[0]) * phi / (eps + phi * phi)
+        xr, ur = mpc.ref.window(t, 1)
+        dx, du = x - xr[0], prev.u_plan[0] - ur[0]
+        cost += 0.5 * float(dx @ dx) + 0.5 * float(du @ du)
+        x = x_next
+        xs.append(x)
+    return np.array(xs), cost
+
+
+def test_rti_closed_loop_tracks_ipopt(cstr, cstr_ref):
+    """Closed loop (N = 12, 40 steps, disturbance 0.02 sin t, adaptive law on): RTI's states stay within
+    2e-3 of IPOPT's and its closed-loop cost within 2 % (measured here: 3.8e-4 and 0.36 %;
+    converged sqp: 2.6e-9 and 2.8e-8)."""
+    x0 = np.array([0.36, 0.58])
+    runs = {s: closed_loop(make(cstr, cstr_ref, solver=s), cstr, x0, 40) for s in ("rti", "ipopt")}
+    (xa, ca), (xb, cb) = runs["rti"], runs["ipopt"]
+    dx = float(np.max(np.abs(xa - xb)))
+    assert dx < 2e-3, dx
+    assert abs(ca - cb) / cb < 0.02, (ca, cb)
