@@ -66,6 +66,9 @@ class Child:
         self.log.parent.mkdir(parents=True, exist_ok=True)
         fh = open(self.log, "wb")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
+        # one BLAS thread per node unless the user says otherwise: the nodes' dense work is small
+        # (a 20x20 QP), and a thread pool per process makes it 2-3x slower on shared cores (docs/performance.md)
+        env.setdefault("OPENBLAS_NUM_THREADS", "1")
         parent = os.getpid()
         self.proc = subprocess.Popen(self.argv, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                      preexec_fn=lambda: _die_with_parent(parent), env=env)
