@@ -123,11 +123,22 @@ class Result:
     """One run (one mode) of an experiment: ``metrics``, ``verdict``, ``trajectories``, ``plot``, ``save``."""
 
     def __init__(self, experiment: Experiment | None, arrays: Mapping[str, np.ndarray], metrics: Mapping[str, Any],
-                 warnings: tuple[str, ...] = ()):
+                 warnings: tuple[str, ...] = (), recording: bytes | None = None):
         self.experiment = experiment
         self.arrays: dict[str, np.ndarray] = dict(arrays)
         self.metrics = Metrics.from_dict(metrics)
         self.warnings = tuple(warnings)
+        self.recording = recording  # the bytes of run.rrd, when the run had a viewer
+
+    def show(self, *, width: int | str = "auto", height: int | str = 640) -> Any:
+        """Show the run's Rerun recording inline in a notebook (``rerun-notebook``); the run must have
+        been made with a viewer (``viewer="notebook"`` shows it at once)."""
+        if not self.recording:
+            raise ValueError("show: expected a result with a recording (run with viewer='notebook' or 'save'), "
+                             "got none")
+        from cmda.dashboard.sinks import show_in_notebook
+
+        return show_in_notebook(self.recording, width=width, height=height)
 
     @property
     def verdict(self) -> Verdict | None:
@@ -235,6 +246,8 @@ class Result:
                              figures=figures)
         if exp is not None:
             (out / SCENARIO_FILE).write_text(exp.to_yaml())
+        if self.recording and not (out / "run.rrd").exists():
+            (out / "run.rrd").write_bytes(self.recording)
         return out
 
     def __repr__(self) -> str:
@@ -287,7 +300,8 @@ def _read_one(folder: Path, exp: Experiment | None) -> Result:
     with np.load(folder / "trajectories.npz") as z:
         arrays = {k: z[k] for k in z.files}
     metrics = json.loads((folder / "metrics.json").read_text())
-    return Result(exp, arrays, metrics)
+    rrd = folder / "run.rrd"
+    return Result(exp, arrays, metrics, recording=rrd.read_bytes() if rrd.is_file() else None)
 
 
 def open_run(path: str | Path, *, experiment: Experiment | None = None) -> Result | Comparison:

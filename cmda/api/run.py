@@ -138,20 +138,15 @@ def run(experiment: Experiment, *, transport: Transport = "inproc", clock: Clock
                             designs=designs)
             except RunFailed as exc:
                 raise RunError(str(exc)) from None
-            results[mode] = Result(experiment, r.traj, r.metrics, r.warnings)
+            rrd = (work / "run.rrd").read_bytes() if viewer != "none" and (work / "run.rrd").is_file() else None
+            results[mode] = Result(experiment, r.traj, r.metrics, r.warnings, recording=rrd)
             if viewer == "notebook":
-                _show_in_notebook(work / "run.rrd")
+                results[mode].show()
         result: Result | Comparison = (Comparison(results["adaptive"], results["baseline"]) if compare
                                        else results[modes[0]])
         if out is not None:
             result.save(base)
     return result
-
-
-def _show_in_notebook(rrd: Path) -> None:
-    from cmda.dashboard.sinks import show_in_notebook
-
-    show_in_notebook(rrd)
 
 
 def sweep(experiment: Experiment, *, loss: Sequence[float] = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5),

@@ -274,3 +274,19 @@ class WebViewer:
             except ProcessLookupError:
                 pass
             p.wait(5)
+
+
+def show_in_notebook(rrd: bytes, *, width: int | str = "auto", height: int | str = 640) -> Any:
+    """Show a saved recording (the bytes of a ``run.rrd``) in Rerun's notebook viewer, inline.
+
+    Needs the ``rerun-notebook`` package (``rerun-sdk[notebook]``). The widget loads its
+    JavaScript from Rerun's CDN unless ``RERUN_NOTEBOOK_ASSET`` says otherwise (``serve-local``
+    serves it from the kernel: offline use). Returns the viewer (display it again by returning it
+    from a cell).
+    """
+    from rerun.notebook import Viewer
+
+    viewer = Viewer(width=width, height=height, recording=rr.RecordingStream("cmda-notebook"))
+    viewer.display()
+    viewer._viewer.send_rrd(rrd)  # the widget's own intake (what its flush hook calls for live data)
+    return viewer

@@ -145,3 +145,15 @@ def test_bad_arguments_are_named():
         cmda.run(exp, steps=0)
     with pytest.raises(FileNotFoundError):
         cmda.open(ROOT / "scenarios")
+
+
+@pytest.mark.timeout(120)
+def test_notebook_viewer_gets_the_recording(tmp_path: Path):
+    r = cmda.run(cmda.load(WINGROCK), steps=5, viewer="notebook")  # outside Jupyter the widget only prints
+    assert r.recording and r.recording[:4] == b"RRF2"
+    assert r.metrics.raw["dashboard"]["agents"]["a1"]["agent"] == 5
+    assert type(r.show()).__name__ == "Viewer"
+    back = cmda.open(r.save(tmp_path / "run"))
+    assert back.recording == r.recording
+    with pytest.raises(ValueError, match="recording"):
+        cmda.run(cmda.load(WINGROCK), steps=3).show()
