@@ -157,3 +157,14 @@ def test_notebook_viewer_gets_the_recording(tmp_path: Path):
     assert back.recording == r.recording
     with pytest.raises(ValueError, match="recording"):
         cmda.run(cmda.load(WINGROCK), steps=3).show()
+
+
+@pytest.mark.timeout(150)
+def test_zenoh_transport_gives_the_inproc_trajectories():
+    # a changed experiment (no file of its own): the nodes load the data the API writes for them
+    exp = cmda.load(WINGROCK).with_seed(2).with_agents(a1={"x0": [-8.0, 4.0]})
+    z = cmda.run(exp, transport="zenoh", steps=15)
+    i = cmda.run(exp, steps=15)
+    assert z.metrics.transport == "zenoh" and i.metrics.transport == "inproc"
+    _same_arrays(z.arrays, i.arrays)
+    assert np.array_equal(z.arrays["a1/x"][0], [-8.0, 4.0])
