@@ -49,6 +49,7 @@ nav:
   - Protocol: protocol.md
   - Architecture: architecture.md
   - Reproduction: reproduction.md
+  - Performance: performance.md
   - Link emulation: netem.md
   - Dashboard: dashboard.md
   - Deployment: deployment.md
