@@ -16,7 +16,7 @@ Per step ``t``::
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -79,6 +79,7 @@ class AgentEngine:
         self.plan_steps = 0
         self.fallback_steps = 0
         self.saturated_steps = 0
+        self.nonfinite_inputs = 0  # non-finite u^m (or weight updates) replaced before they reached the plant
         self._V_next: float | None = None  # V_a of the K the next step starts from
         self.rec: dict[str, list[Any]] = {k: [] for k in RECORDS}
 
@@ -148,8 +149,12 @@ class AgentEngine:
     def advance(self, *, received: bool, deadline_missed: bool = False) -> StepReport:
         """Apply one step with the best available ``u^m``; ``received``: the command for this step arrived
         in its window; ``deadline_missed``: the window closed by its deadline."""
-        t = self.state.step
-        sel = buf.select(self.plan, t, self.fallback, self.last_u_m, self.params.model.m, self.use_buffer)
+        t, m = self.state.step, self.params.model.m
+        sel = buf.select(self.plan, t, self.fallback, self.last_u_m, m, self.use_buffer)
+        if not np.all(np.isfinite(sel.u_m)):  # never reaches the plant (a validated command cannot carry one)
+            self.nonfinite_inputs += 1
+            held = self.last_u_m if np.all(np.isfinite(self.last_u_m)) else np.zeros(m)
+            sel = buf.select(None, t, self.fallback, held, m, self.use_buffer)
         if deadline_missed:
             self.deadline_misses += 1
         if not received:
@@ -160,6 +165,10 @@ class AgentEngine:
             self.fallback_steps += 1
         s0 = self.state
         self.state, out = step(self.params, s0, sel.u_m, sel.apply_adaptive)
+        if not np.all(np.isfinite(out.K_next)):  # keep the weights finite: skip a non-finite update
+            self.nonfinite_inputs += 1
+            self.state = AgentState(self.state.step, self.state.x, s0.K)
+            out = replace(out, K_next=s0.K)
         self.last_sel, self.last_u_m = sel, np.asarray(sel.u_m, float)
         return self._record(s0, out, sel)
 
@@ -210,4 +219,5 @@ class AgentEngine:
         return {"steps": len(self.rec["u"]), "deadline_misses": self.deadline_misses,
                 "commands_missed": self.commands_missed, "plan_steps": self.plan_steps,
                 "fallback_steps": self.fallback_steps, "saturated_steps": self.saturated_steps,
+                "nonfinite_inputs": self.nonfinite_inputs,
                 "round_trip_ms": percentiles(self.rtt_ms), "resumed_from": self.resumed_from}

@@ -13,19 +13,27 @@ clock without deadlines plays on at once).
 
 Drivers: :meth:`run` blocks on the inbox (a process over Zenoh); :meth:`poll` handles what the
 inbox holds and what the clock says is due, and returns (the in-process scheduler,
-:mod:`cmda.harness.inproc`, and tests). Transport callbacks only enqueue. Every command passes
-:meth:`_on_command` on its way to :meth:`agent.engine.AgentEngine.offer`.
+:mod:`cmda.harness.inproc`, and tests). Transport callbacks only enqueue.
+
+Nothing reaches :meth:`agent.engine.AgentEngine.offer` unchecked: every payload is bounded in
+size and decoded (:meth:`cmda.node.base.NodeBase.accept`), checked against the scenario
+(:func:`cmda.wire.validate.check_command`: an ``N x m`` plan of finite numbers for a step in
+``[own step - 4N, own step]``; Envelopes likewise) and then passes the incarnation gate
+(:mod:`agent.gate`, in :meth:`_admit`): the agent follows one coordinator incarnation at a time.
+Anything else is dropped and counted per reason.
 """
 
 from __future__ import annotations
 
 import queue
+import threading
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from agent import gate
 from agent.core import AgentParams
 from agent.engine import AgentEngine
 from cmda.node.base import NodeBase
@@ -33,10 +41,11 @@ from cmda.node.clock import Clock, LinkSender, LockstepClock
 from cmda.records import save_record
 from cmda.scenario.experiment import Experiment
 from cmda.transport.base import Transport
-from cmda.wire import codec, keys
+from cmda.wire import codec, keys, validate
 from cmda.wire.messages import AgentInfo, Command, Envelope, Event
 
-LOST = "__coordinator_lost__"  # inbox marker: the coordinator's liveliness token disappeared
+TOKEN = "__coordinator_token__/"  # inbox marker: a coordinator token appeared (b"1") or disappeared (b"0")
+LAG = 4  # a command older than LAG * N steps is dropped (no element of it could still be played)
 
 
 class AgentNode(NodeBase):
@@ -56,6 +65,12 @@ class AgentNode(NodeBase):
         self.state_file = Path(state_file) if state_file else None
         self.done = False
         self.coordinator_lost = False
+        self.coordinator_seen = threading.Event()  # set on the transport's thread when a coordinator token appears
+        self.gate = gate.Gate()
+        self.shapes = validate.Shapes(spec.model.d, spec.model.m, spec.mpc.horizon)
+        self._max_cmd = self.shapes.command_bytes
+        self._max_env = validate.Shapes.envelope_bytes(self._max_cmd)
+        self._k_down = f"{agent_id}/down"
         self._started = False
         self._open: int | None = None  # the step whose window is open (its observation is out)
         self._k_cmd = keys.cmd(run_id, agent_id)
@@ -75,9 +90,10 @@ class AgentNode(NodeBase):
     def resumed_from(self) -> int | None:
         return self.engine.resumed_from
 
-    def _on_coordinator(self, key: str, alive: bool) -> None:
-        if not alive and not self.done:
-            self.inbox.put((LOST, b""))
+    def _on_coordinator(self, key: str, alive: bool) -> None:  # the transport's thread: only enqueue
+        self.inbox.put((TOKEN + key, b"1" if alive else b"0"))
+        if alive:
+            self.coordinator_seen.set()
 
     # ----------------------------------------------------------------- restarts
 
@@ -166,14 +182,51 @@ class AgentNode(NodeBase):
         self.done = True
 
     def _on_message(self, key: str, payload: bytes) -> None:
-        if key == LOST:
-            return self._lose("its liveliness token disappeared")
-        msg = self.accept(payload, (Command, Envelope), sender=keys.COORDINATOR)
+        if key.startswith(TOKEN):
+            return self._on_token(key[len(TOKEN):], payload == b"1")
+        msg = self.accept(payload, (Command, Envelope), sender=keys.COORDINATOR, max_bytes=self._max_env)
         if msg is None or self.done:
             return
         if isinstance(msg, Envelope):
             return self._on_envelope(msg)
-        self._on_command(msg)
+        if self._admit(msg):
+            self._on_command(msg)
+
+    def _window(self) -> tuple[int, int]:
+        own = self.engine.step
+        return own - LAG * self.shapes.horizon, own
+
+    def _admit(self, cmd: Command) -> bool:
+        """Check a decoded command against the scenario and the incarnation gate; False: dropped and counted."""
+        try:
+            validate.check_command(cmd, self.shapes, window=self._window())
+        except validate.DecodeError as exc:
+            self.reject(validate.reason(exc), str(exc))
+            return False
+        self.gate, v = gate.on_command(self.gate, cmd.incarnation, cmd.plan_id)
+        if not v.accepted:
+            self.reject(v.reason, f"a command of incarnation {cmd.incarnation} (plan {cmd.plan_id}); following "
+                                  f"{self.gate.current or 'none'}", level="info" if v.reason == gate.STALE else "warn")
+            return False
+        if v.adopted:
+            was = f" instead of {v.replaced} (its token is gone)" if v.replaced else ""
+            self.event("info", f"following coordinator incarnation {v.adopted}{was} at step {self.engine.step}")
+        return True
+
+    def _on_token(self, key: str, alive: bool) -> None:
+        inc = keys.incarnation_of(key)
+        self.gate, ev = gate.on_token(self.gate, inc, alive)
+        if ev.bad:
+            self.reject(gate.BAD_TOKEN, f"a coordinator token that names no incarnation: {key[:120]!r}")
+        if self.done:
+            return
+        if ev.lost:
+            self._lose(f"the liveliness token of incarnation {ev.lost} disappeared")
+        elif ev.resumed and self.coordinator_lost:
+            self.coordinator_lost = False
+            self.event("info", f"coordinator incarnation {ev.resumed} back at step {self.engine.step}")
+        elif not alive and self.gate.current is None and not self.gate.alive:
+            self._lose("its liveliness token disappeared before it sent a command")
 
     def _on_command(self, cmd: Command) -> None:
         self.engine.offer(cmd, received_at=time.perf_counter())
@@ -185,11 +238,20 @@ class AgentNode(NodeBase):
 
     def _on_envelope(self, env: Envelope) -> None:
         """The coordinator's step ``s`` has passed (virtual time); release what has arrived by our cutoff."""
+        try:
+            validate.check_envelope(env, self._k_down, max_payload=self._max_cmd, window=self._window())
+        except validate.DecodeError as exc:
+            return self.reject(validate.reason(exc), str(exc))
         if env.deliver_at.size:
-            cmd = self.accept(env.payload, Command, sender=keys.COORDINATOR)
-            if cmd is not None:
+            cmd = self.accept(env.payload, Command, sender=keys.COORDINATOR, max_bytes=self._max_cmd)
+            if cmd is not None and self._admit(cmd):
                 for t_arr in env.deliver_at:
                     self.engine.offer(cmd, float(t_arr))
+        if not self.gate.alive:  # an envelope tells that a step has passed only while a coordinator is there
+            if not env.deliver_at.size:
+                self.reject(gate.NO_TOKEN, f"an envelope of step {env.header.step} while no coordinator token is "
+                                           f"alive")
+            return
         t = self._open
         if t is None or env.header.step != t:
             return
@@ -273,7 +335,10 @@ class AgentNode(NodeBase):
         return {"agent": self.sender, "steps": c["steps"], "deadline_misses": c["deadline_misses"],
                 "commands_missed": c["commands_missed"], "plan_steps": c["plan_steps"],
                 "fallback_steps": c["fallback_steps"], "saturated_steps": c["saturated_steps"],
+                "nonfinite_inputs": c["nonfinite_inputs"],
                 "decode_errors": self.decode_errors, "rejected": dict(self.rejected),
+                "incarnation": {"followed": self.gate.current, "switches": self.gate.switches,
+                                "retired": sorted(self.gate.retired)},
                 "round_trip_ms": c["round_trip_ms"], "coordinator_lost": self.coordinator_lost,
                 "resumed_from": c["resumed_from"], "events": self.events,
                 "links": {"up": self.uplink.counters()} if self.uplink is not None else {}}

@@ -49,8 +49,8 @@ def sample_messages(N: int, d: int = 2, m: int = 1) -> dict[str, Any]:
     hdr = msg.Header(msg.PROTOCOL_VERSION, "wingrock", "a1", 1234, 57, 1_754_000_000.123456)
     obs = msg.Observation(hdr, rng.normal(size=d), rng.normal(size=m), 56, 0, rng.normal(size=m), 0, False)
     chdr = msg.Header(msg.PROTOCOL_VERSION, "wingrock", "coordinator", 4321, 57, 1_754_000_000.124)
-    cmd = msg.Command(chdr, 57, 57, rng.normal(size=(N, m)), rng.normal(size=(N + 1, d)), rng.normal(size=d),
-                      rng.normal(size=m), True, 0.0731, False)
+    cmd = msg.Command(chdr, "0123456789abcdef", 57, 57, rng.normal(size=(N, m)), rng.normal(size=(N + 1, d)),
+                      rng.normal(size=d), rng.normal(size=m), True, 0.0731, False)
     return {"Observation": obs, "Command": cmd}
 
 

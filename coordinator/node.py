@@ -7,6 +7,20 @@ observation with a command packet (the whole planned sequence). Agents that disa
 served. Missing observations (netem) are bridged by predicting the state with the nominal
 model and the inputs the agent acknowledged.
 
+Every input is checked before use (:mod:`cmda.wire.validate`): a payload is bounded in size before
+it is decoded, an observation must have the scenario's shapes and finite numbers, and its step
+must lie within a window of the last step served to that agent: one step ahead in lockstep, in
+realtime as many as the time since then allows (plus the horizon). An observation beyond the
+window is dropped and counted; the next one, if it follows it step by step, is taken as a
+resynchronisation (the agent really moved on), so a legitimate jump costs one step, a single
+forged far-future step costs nothing. A final observation is taken at any step.
+
+The coordinator draws a fresh incarnation id when it starts: its liveliness token is
+``alive/coordinator/<incarnation>`` and every command carries the id (``agent/gate.py``). On a
+secured run (the coordinator's session is the Zenoh router) it also watches which sessions
+connect (:func:`cmda.transport.security.on_link`): a second session with a known certificate, or
+one with no identity of the run, is reported as a warning.
+
 Drivers, as for the agent: :meth:`CoordinatorNode.run` blocks on the inbox (a process over
 Zenoh), :meth:`CoordinatorNode.poll` handles what the inbox holds and returns (the in-process
 scheduler). Transport callbacks only enqueue. The clock only decides the emulated links'
@@ -16,10 +30,12 @@ observation as it comes.
 
 from __future__ import annotations
 
+import math
 import queue
+import secrets
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -27,8 +43,9 @@ from cmda.node.base import NodeBase
 from cmda.node.clock import Clock, LinkSender, LockstepClock
 from cmda.records import percentiles, save_record
 from cmda.scenario.experiment import Experiment
+from cmda.transport import security
 from cmda.transport.base import Transport
-from cmda.wire import codec, keys
+from cmda.wire import codec, keys, validate
 from cmda.wire.messages import Command, CoordinatorTelemetry, DesignInfo, Envelope, Event, Observation
 from coordinator.controller import AgentController, Joined, controllers
 from coordinator.design import AgentDesign, design_all
@@ -36,6 +53,13 @@ from coordinator.mpc import MpcResult
 
 ROLE = keys.COORDINATOR
 ALIVE = "__alive__/"  # inbox marker: an agent's liveliness token appeared (b"1") or disappeared (b"0")
+LINK = "__link__/"    # inbox marker: a remote session connected (b"1<zid> <identity>") or left (b"0...")
+SLACK_S = 1.0         # realtime: seconds of network delay and jitter allowed in an observation's step window
+
+
+def new_incarnation() -> str:
+    """A fresh coordinator incarnation id: 64 random bits as 16 lowercase hex digits."""
+    return secrets.token_hex(8)
 
 
 class _Served:
@@ -49,6 +73,8 @@ class _Served:
         self.last_seen = 0.0
         self.last_step = -1
         self.last_seq = 0
+        self.served_at = 0.0                   # monotonic time of the last observation served
+        self.beyond: int | None = None         # step of the last observation dropped beyond the window
         self.steps: list[int] = []
         self.x_ref: list[np.ndarray] = []
         self.u_ref: list[np.ndarray] = []
@@ -66,12 +92,17 @@ class _Served:
 class CoordinatorNode(NodeBase):
     def __init__(self, exp: Experiment, transport: Transport, run_id: str, *, clock: Clock | None = None,
                  adapt: bool = True, designs: dict[str, AgentDesign] | None = None,
-                 downlinks: dict[str, Any] | None = None):
+                 downlinks: dict[str, Any] | None = None, incarnation: str | None = None,
+                 sessions: Mapping[str, str] | None = None):
         super().__init__(run_id, ROLE)
         self.exp, self.tr, self.adapt = exp, transport, adapt
+        self.incarnation = incarnation if incarnation is not None else new_incarnation()
+        self.sessions = security.Sessions(dict(sessions)) if sessions is not None else None
         self.clock: Clock = clock if clock is not None else LockstepClock(exp.dt, exp.runtime.deadline)
         self.designs = designs or design_all(exp)
         self.served = {aid: _Served(c) for aid, c in controllers(self.designs, adapt=adapt).items()}
+        self.shapes = {aid: validate.Shapes(d.agent.model.d, d.agent.model.m, d.agent.mpc.horizon)
+                       for aid, d in self.designs.items()}
         self.downlinks: dict[str, LinkSender] = {}
         for aid, link in (downlinks or {}).items():
             k = keys.cmd(run_id, aid)
@@ -81,7 +112,12 @@ class CoordinatorNode(NodeBase):
         self._k_event = keys.telemetry(run_id, "event", ROLE)
         transport.subscribe(keys.all_obs(run_id), self.enqueue)
         transport.watch_liveliness(keys.all_alive(run_id, "agent"), self._on_agent_alive)
-        transport.declare_token(keys.alive(run_id, ROLE, ROLE))
+        if self.sessions is not None:
+            transport.watch_sessions(self._on_session)
+        transport.declare_token(keys.coordinator_token(run_id, self.incarnation))
+
+    def _on_session(self, zid: str, identity: str | None, up: bool) -> None:  # the transport's thread
+        self.inbox.put((LINK + zid, (b"1" if up else b"0") + (identity or "").encode()))
 
     def _on_agent_alive(self, key: str, alive: bool) -> None:
         self.inbox.put((ALIVE + keys.last_chunk(key), b"1" if alive else b"0"))
@@ -100,21 +136,60 @@ class CoordinatorNode(NodeBase):
         """One message from the inbox: an observation, an emulated-link Envelope or a liveliness change."""
         if key.startswith(ALIVE):
             return self._liveliness(keys.last_chunk(key), payload == b"1")
+        if key.startswith(LINK):
+            return self._session(key[len(LINK):], payload[1:].decode(errors="replace") or None, payload[:1] == b"1")
         aid = keys.last_chunk(key)
         s = self.served.get(aid)
         if s is None:
-            return self.reject("unknown-agent", f"a message on {key}: not an agent of this scenario")
-        msg = self.accept(payload, (Observation, Envelope), sender=aid)
+            return self.reject("unknown-agent", f"a message on {key[:120]}: not an agent of this scenario")
+        shapes = self.shapes[aid]
+        max_obs = shapes.observation_bytes
+        msg = self.accept(payload, (Observation, Envelope), sender=aid, max_bytes=shapes.envelope_bytes(max_obs))
         if msg is None:
             return
-        if isinstance(msg, Envelope):
-            if msg.deliver_at.size == 0:
-                return self._on_missing(aid, s, msg.header.step)
-            obs = self.accept(msg.payload, Observation, sender=aid)
-            if obs is not None:
-                self._on_observation(aid, s, obs, arrival=float(msg.deliver_at[0]))
-            return
+        try:
+            if isinstance(msg, Envelope):  # (a final observation is never emulated)
+                step = msg.header.step
+                window = self._window(s, step)
+                validate.check_envelope(msg, f"{aid}/up", max_payload=max_obs, window=window)
+                if msg.deliver_at.size == 0:
+                    return self._on_missing(aid, s, step)
+                obs = self.accept(msg.payload, Observation, sender=aid, max_bytes=max_obs)
+                if obs is not None:
+                    validate.check_observation(obs, shapes, window=(step, step))
+                    self._on_observation(aid, s, obs, arrival=float(msg.deliver_at[0]))
+                return
+            validate.check_observation(msg, shapes, window=self._window(s, msg.header.step, msg.final))
+        except validate.DecodeError as exc:
+            return self.reject(validate.reason(exc), f"agent {aid}: {exc}")
         self._on_observation(aid, s, msg)
+
+    def _window(self, s: _Served, step: int, final: bool = False) -> tuple[int, int | None]:
+        """The steps an observation of this agent may carry now: ``[0, last served + lead]`` (see the module
+        docstring); the step right after one dropped beyond the window is taken (a resynchronisation)."""
+        if final or s.last_step < 0:
+            return 0, None
+        period = getattr(self.clock, "period", None)
+        if period is None:  # lockstep: an agent moves one step per answer
+            lead = 1
+        else:
+            lead = s.ctrl.agent.mpc.horizon + 2 * math.ceil((self._monotonic() - s.served_at + SLACK_S) / period)
+        hi = s.last_step + lead
+        if step > hi:
+            resync = s.beyond is not None and step == s.beyond + 1
+            s.beyond = step
+            if resync:
+                self.event("warn", f"agent {s.ctrl.agent.id} resynchronised at step {step} (the last step served "
+                                   f"was {s.last_step})")
+                return 0, None
+        return 0, hi
+
+    def _session(self, zid: str, identity: str | None, up: bool) -> None:
+        if self.sessions is None:
+            return
+        self.sessions, ev = security.on_link(self.sessions, zid, identity, up)
+        if ev is not None:
+            self.event(ev.level, ev.text)
 
     def _liveliness(self, aid: str, alive: bool) -> None:
         s = self.served.get(aid)
@@ -191,14 +266,16 @@ class CoordinatorNode(NodeBase):
     def _serve(self, aid: str, s: _Served, joined: Joined, step: int, x: np.ndarray, u_a: np.ndarray, *,
                predicted: bool, arrival: float | None, t_in: float) -> None:
         s.last_step = step
+        s.served_at = self._monotonic()
+        s.beyond = None
         s.x_hat, s.u_a = np.asarray(x, float), np.asarray(u_a, float)
         plan = s.ctrl.command(joined, step, x, u_a, s.last_result)
         r = s.last_result = plan.result
         if not r.ok:
             s.mpc_failures += 1
         s.u_m = r.u_plan[0]
-        cmd = Command(self.header(step), step, step, r.u_plan, r.x_plan, plan.x_ref, plan.u_ref, r.ok, r.solve_ms,
-                      predicted)
+        cmd = Command(self.header(step), self.incarnation, step, step, r.u_plan, r.x_plan, plan.x_ref, plan.u_ref,
+                      r.ok, r.solve_ms, predicted)
         data = codec.encode(cmd)
         link = self.downlinks.get(aid)
         if link is None:
@@ -279,6 +356,11 @@ class CoordinatorNode(NodeBase):
         all_step = [v for s in self.served.values() for v in s.step_ms]
         return {"agents": agents, "solve_ms": percentiles(all_solve), "step_ms": percentiles(all_step),
                 "decode_errors": self.decode_errors, "rejected": dict(self.rejected), "failed": self.failed,
+                "incarnation": self.incarnation,
+                "sessions": ({"impostor_attempts": self.sessions.impostor_attempts,
+                              "unknown_sessions": self.sessions.unknown_sessions,
+                              "bound": sorted(security.bound_identities(self.sessions))}
+                             if self.sessions is not None else None),
                 "events": self.events,
                 "links": {aid: {"down": link.counters()} for aid, link in self.downlinks.items()}}
 

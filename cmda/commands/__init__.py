@@ -24,4 +24,5 @@ COMMANDS: dict[str, CommandInfo] = {
     "coordinator": CommandInfo("cmda.commands.coordinator", "run the coordinator node"),
     "agent": CommandInfo("cmda.commands.agent", "run one agent node"),
     "dashboard": CommandInfo("cmda.commands.dashboard", "attach the Rerun dashboard to a running deployment"),
+    "certs": CommandInfo("cmda.commands.certs", "make a CA and one certificate per node for --tls DIR"),
 }

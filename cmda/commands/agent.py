@@ -8,12 +8,15 @@ import time
 from pathlib import Path
 
 from cmda.commands.base import (
+    DEFAULT_TLS_ENDPOINT,
     CliError,
     ExitCode,
     add_await_dashboard,
     add_zenoh_arguments,
     await_dashboard,
+    load_certs,
     load_experiment,
+    open_secure,
     open_zenoh,
     positive_steps,
     run_id,
@@ -30,7 +33,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int)
     p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
     p.add_argument("--time-scale", type=float, default=1.0)
-    p.add_argument("--wait", type=float, default=120.0, help="seconds to wait for the coordinator")
+    p.add_argument("--wait", type=float, default=120.0,
+                   help="seconds to wait for the coordinator (with --tls: for its router, then for its token)")
     p.add_argument("--state-file", metavar="FILE.npz",
                    help="persist (step, x, K) after every step and resume from it after a restart")
     add_await_dashboard(p)
@@ -53,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
     rid = run_id(args.run_id or exp.name)
     stop = stop_event()
-    tr = open_zenoh(f"agent-{args.id}", args, listen_default=None)
+    tr = _open(args)
     try:
         try:
             uplink = agent_uplink(exp, args.id, args.replay_links)
@@ -66,9 +70,9 @@ def run(args: argparse.Namespace) -> int:
                 print(f"agent {args.id}: resumed at step {node.resumed_from} (learned weights restored)", flush=True)
         except (ValueError, OSError, KeyError) as exc:
             raise CliError(f"--state-file: {exc}") from None
-        # wait for the coordinator's liveliness token before starting (agents may start first)
-        seen = threading.Event()
-        tr.watch_liveliness(keys.all_alive(rid, "coordinator"), lambda k, alive: alive and seen.set())
+        # wait for a coordinator's liveliness token before starting (agents may start first); the node's own
+        # watch sets it, after it has queued the token for its incarnation gate
+        seen = node.coordinator_seen
         t_end = time.monotonic() + args.wait
         while not seen.is_set() and not stop.is_set():
             if time.monotonic() > t_end:
@@ -90,3 +94,23 @@ def run(args: argparse.Namespace) -> int:
     finally:
         tr.close()
     return ExitCode.OK if node.done else ExitCode.INTERRUPTED
+
+
+def _open(args: argparse.Namespace):
+    """The agent's session: a mutual-TLS client of the coordinator's router (``--tls``), or a plain peer."""
+    if not args.tls:
+        return open_zenoh(f"agent-{args.id}", args, listen_default=None)
+    from cmda.transport import security
+
+    if args.listen:
+        raise CliError("--listen: with --tls an agent is a client of the coordinator; expected --connect only")
+    rc = load_certs(args)
+    if args.id not in rc.agents:
+        raise CliError(f"--tls {rc.dir}: expected a certificate for agent {args.id} "
+                       f"({security.agent_identity(args.id)}.pem), got agents {sorted(rc.agents)}")
+    connect = args.connect or [DEFAULT_TLS_ENDPOINT]
+    tr = open_secure(f"agent-{args.id}", args,
+                     lambda: security.client_settings(rc.ca, rc.agents[args.id], connect, open_timeout_s=args.wait),
+                     what=security.agent_identity(args.id))
+    print(f"agent {args.id}: mutual TLS to {', '.join(connect)} as {security.agent_identity(args.id)}", flush=True)
+    return tr

@@ -5,12 +5,14 @@ from __future__ import annotations
 import argparse
 import re
 import signal
+import sys
 import threading
 from enum import IntEnum
 from pathlib import Path
 from typing import Any
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+DEFAULT_TLS_ENDPOINT = "tls/127.0.0.1:7447"
 
 
 class CliError(Exception):
@@ -75,6 +77,25 @@ def add_zenoh_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--zenoh-config", metavar="FILE.json5", help="a Zenoh configuration file (honoured as given)")
     p.add_argument("--seed", type=int, help="override the scenario seed (every node of a run must agree)")
     p.add_argument("--replay-links", metavar="DIR", help="replay the link traces recorded in DIR (a run's nodes/)")
+    add_security_arguments(p)
+
+
+def add_security_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--tls", metavar="DIR",
+                   help="mutual TLS with this node's certificate from DIR (made by `cmda certs DIR`): the "
+                        "coordinator is a Zenoh router with the run's access-control list, the others its clients "
+                        "(endpoints tls/HOST:PORT, default tls/127.0.0.1:7447; docs/security.md)")
+    g.add_argument("--insecure", action="store_true",
+                   help="plain TCP peers, no authentication: anyone who reaches the port can command the agents "
+                        "(the default without --tls; said on every start)")
+
+
+def warn_insecure(name: str, endpoints: list[str] | None) -> None:
+    """Say on stderr, on every start, that this node runs without security."""
+    where = ", ".join(endpoints) if endpoints else "its Zenoh endpoints"
+    print(f"cmda {name}: INSECURE: plain TCP without authentication; anyone who can reach {where} can command the "
+          f"agents and read every message (use --tls DIR, docs/security.md)", file=sys.stderr, flush=True)
 
 
 def add_await_dashboard(p: argparse.ArgumentParser) -> None:
@@ -111,11 +132,45 @@ def await_dashboard(tr: Any, key: str, seconds: float, who: str, stop: threading
 
 
 def open_zenoh(name: str, args: argparse.Namespace, *, listen_default: list[str] | None) -> Any:
-    """A Zenoh transport from the node flags; a session that cannot open is one line for the user."""
+    """A plain Zenoh transport from the node flags (says it is insecure); a session that cannot open is one line."""
     from cmda.transport.zenoh import ZenohTransport
 
     listen = args.listen or listen_default
+    warn_insecure(name, (listen or []) + (args.connect or []))
     try:
         return ZenohTransport(name, listen=listen, connect=args.connect, config_file=args.zenoh_config)
     except Exception as exc:  # zenoh.ZError and config errors: one line for the user
         raise CliError(f"zenoh: could not open a session ({exc})") from None
+
+
+def load_certs(args: argparse.Namespace) -> Any:
+    """The certificate directory of ``--tls DIR`` (one line for the user if it is not one)."""
+    from cmda.transport.security import load_run_certs
+
+    try:
+        return load_run_certs(args.tls)
+    except (OSError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+
+
+def open_secure(name: str, args: argparse.Namespace, settings_of: Any, *, what: str) -> Any:
+    """A secured Zenoh transport with the settings ``settings_of()`` builds; any failure is one line for the user.
+
+    ``what`` names who this session is, for the message when it cannot open (a refused client).
+    """
+    from cmda.transport.zenoh import ZenohTransport
+
+    try:
+        settings = settings_of()
+    except (OSError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+    try:
+        return ZenohTransport(name, settings=settings, config_file=args.zenoh_config)
+    except Exception as exc:  # zenoh.ZError: one line for the user
+        where = settings.get("listen/endpoints") if settings.get("mode") == "router" else settings["connect/endpoints"]
+        hint = ("" if settings.get("mode") == "router" else
+                f" within {settings['connect/timeout_ms'] / 1000:g} s: the coordinator is not up there, does not "
+                f"trust this certificate, or another session already holds the identity {what} (one session per "
+                f"identity)")
+        raise CliError(f"zenoh: could not open a mutual-TLS session as {what} on {', '.join(where)}{hint} "
+                       f"({str(exc).splitlines()[0][:200]})") from None

@@ -8,16 +8,21 @@ from pathlib import Path
 
 from cmda.commands.base import (
     DEFAULT_ENDPOINT,
+    DEFAULT_TLS_ENDPOINT,
     CliError,
     ExitCode,
     add_await_dashboard,
     add_zenoh_arguments,
     await_dashboard,
+    load_certs,
     load_experiment,
+    open_secure,
     open_zenoh,
     run_id,
     stop_event,
 )
+
+TELEMETRY_BYTES = 1 << 16  # a secured router's bound on one telemetry payload from a remote session
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -28,6 +33,39 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep",
                    help="the agents' clock (decides how emulated links deliver)")
     add_await_dashboard(p)
+    p.add_argument("--time-scale", type=float, default=1.0, metavar="S",
+                   help="realtime: the agents' --time-scale (bounds the steps an observation may skip)")
+    p.add_argument("--ready-file", help=argparse.SUPPRESS)  # written once the node serves (for the launcher)
+
+
+def _size_limits(exp) -> dict[str, int]:
+    """Per-key payload bounds for the router: an observation (in its envelope) and a telemetry message."""
+    from cmda.wire.validate import Shapes
+
+    obs = max(Shapes.envelope_bytes(Shapes(a.model.d, a.model.m, a.mpc.horizon).observation_bytes)
+              for a in exp.agents)
+    return {"obs/*": obs, "tel/**": TELEMETRY_BYTES}
+
+
+def _open(args: argparse.Namespace, exp, rid: str):
+    """The coordinator's session: a mutual-TLS router with the run's ACL (``--tls``), or plain peers."""
+    if not args.tls:
+        # by hand, the coordinator listens on tcp/127.0.0.1:7447 unless told where (or given a config)
+        return open_zenoh("coordinator", args,
+                          listen_default=None if (args.connect or args.zenoh_config) else [DEFAULT_ENDPOINT]), None
+    from cmda.transport import security
+
+    if args.connect:
+        raise CliError("--connect: with --tls the coordinator is the router; expected --listen tls/HOST:PORT only")
+    rc = load_certs(args)
+    agents = [a.id for a in exp.agents]
+    listen = args.listen or [DEFAULT_TLS_ENDPOINT]
+    tr = open_secure("coordinator", args,
+                     lambda: security.router_settings(rid, rc, listen, agents, size_limits=_size_limits(exp)),
+                     what=security.COORDINATOR)
+    print(f"coordinator: mutual TLS on {', '.join(listen)} with the access-control list of run {rid} "
+          f"(certificates {rc.dir})", flush=True)
+    return tr, security.identities_from_certs(rc, agents).expected()
 
 
 def run(args: argparse.Namespace) -> int:
@@ -38,18 +76,23 @@ def run(args: argparse.Namespace) -> int:
 
     exp = load_experiment(args.scenario, args.seed)
     rid = run_id(args.run_id or exp.name)
+    try:
+        clock = make_clock(args.clock, exp.dt, exp.runtime.deadline, args.time_scale)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
     stop = stop_event()
-    # by hand, the coordinator listens on tcp/127.0.0.1:7447 unless told where (or given a config)
-    tr = open_zenoh("coordinator", args,
-                    listen_default=None if (args.connect or args.zenoh_config) else [DEFAULT_ENDPOINT])
+    tr, sessions = _open(args, exp, rid)
     try:
         try:
             downlinks = coordinator_downlinks(exp, args.replay_links)
         except FileNotFoundError as exc:
             raise CliError(str(exc)) from None
-        node = CoordinatorNode(exp, tr, rid, clock=make_clock(args.clock, exp.dt, exp.runtime.deadline),
-                               adapt=not args.no_adapt, downlinks=downlinks)
-        print(f"coordinator: run {rid}, serving {[a.id for a in exp.agents]}", flush=True)
+        node = CoordinatorNode(exp, tr, rid, clock=clock, adapt=not args.no_adapt, downlinks=downlinks,
+                               sessions=sessions)
+        print(f"coordinator: run {rid}, serving {[a.id for a in exp.agents]} (incarnation {node.incarnation})",
+              flush=True)
+        if args.ready_file:
+            Path(args.ready_file).write_text(f"{node.incarnation}\n")
         # before its first telemetry, but never while an agent waits (anything in the inbox: an agent is here)
         await_dashboard(tr, keys.telemetry(rid, "coordinator", keys.COORDINATOR), args.await_dashboard,
                         "coordinator", stop, give_up=lambda: not node.inbox.empty())

@@ -17,7 +17,16 @@ import signal
 import threading
 import time
 
-from cmda.commands.base import CliError, ExitCode, open_zenoh, run_id
+from cmda.commands.base import (
+    DEFAULT_TLS_ENDPOINT,
+    CliError,
+    ExitCode,
+    add_security_arguments,
+    load_certs,
+    open_secure,
+    open_zenoh,
+    run_id,
+)
 
 MODES = ("save", "serve", "spawn", "none")
 
@@ -41,6 +50,27 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="with --connect: wait up to S seconds for a Zenoh link before saying ready (then warn)")
     p.add_argument("--summary-file", metavar="FILE.json", help="write the closing report (per agent) as JSON")
     p.add_argument("--ready-file", help=argparse.SUPPRESS)  # created once ready (for the launcher)
+    add_security_arguments(p)
+    p.add_argument("--observer", default="dashboard", metavar="NAME",
+                   help="with --tls: the observer certificate to use (observer-NAME.pem; default dashboard)")
+
+
+def _open(args: argparse.Namespace):
+    """A read-only observer: a mutual-TLS client of the coordinator's router (``--tls``), or a plain peer."""
+    if not args.tls:
+        return open_zenoh(f"dashboard-{os.getpid()}", args, listen_default=None)
+    from cmda.transport import security
+
+    if args.listen:
+        raise CliError("--listen: with --tls the dashboard is a client of the coordinator; expected --connect only")
+    rc = load_certs(args)
+    if args.observer not in rc.observers:
+        raise CliError(f"--observer: expected one of the observer certificates of {rc.dir} {sorted(rc.observers)}, "
+                       f"got {args.observer!r}")
+    connect = args.connect or [DEFAULT_TLS_ENDPOINT]
+    return open_secure(f"dashboard-{os.getpid()}", args,
+                       lambda: security.client_settings(rc.ca, rc.observers[args.observer], connect, open_timeout_s=60),
+                       what=security.observer_identity(args.observer))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -60,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        transport = open_zenoh(f"dashboard-{os.getpid()}", args, listen_default=None)
+        transport = _open(args)
     except CliError:
         for s, h in old.items():
             signal.signal(s, h)
@@ -70,12 +100,13 @@ def run(args: argparse.Namespace) -> int:
 
     def ready(d: Dashboard) -> None:
         # subscribed is not enough: the subscription only reaches the publishers once a link exists
-        if args.connect:
+        if args.connect or args.tls:
             t_end = time.monotonic() + args.wait_link
             while not transport.linked() and not stop.is_set() and time.monotonic() < t_end:
                 time.sleep(0.01)
             if not transport.linked() and not stop.is_set():
-                print(f"dashboard: warning: no Zenoh link via {args.connect} after {args.wait_link:g} s; "
+                where = args.connect or [DEFAULT_TLS_ENDPOINT]
+                print(f"dashboard: warning: no Zenoh link via {where} after {args.wait_link:g} s; "
                       f"still trying (nothing arrives until then)", flush=True)
         where = d.viewer_url or d.rrd_path or d.grpc_url or "nowhere (mode none)"
         print(f"dashboard: ready run={rid} mode={d.mode} -> {where}", flush=True)

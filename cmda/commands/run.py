@@ -39,6 +39,9 @@ def add_arguments(r: argparse.ArgumentParser) -> None:
     r.add_argument("--replay-links", metavar="RUN_DIR",
                    help="replay the realised link traces of an earlier run instead of drawing new fates")
     r.add_argument("--quiet", action="store_true", help="no progress bar, no assumption table")
+    r.add_argument("--insecure", action="store_true",
+                   help="over Zenoh: plain TCP peers, no certificates, no access control (default: an ephemeral CA, "
+                        "mutual TLS and the run's access-control list; docs/security.md)")
 
 
 def _sigterm_as_interrupt() -> None:
@@ -77,7 +80,8 @@ def _execute_mode(exp: Any, args: argparse.Namespace, work: Path, mode: str, des
                       time_scale=args.time_scale, steps=args.steps, viewer=args.viewer,
                       zenoh_config=args.zenoh_config, replay_links=replay_dir(args.replay_links, mode),
                       designs=designs, progress=None if args.quiet else progress, poll=poll,
-                      keep_viewer=args.keep_viewer or (not args.quiet and sys.stdin.isatty()))
+                      keep_viewer=args.keep_viewer or (not args.quiet and sys.stdin.isatty()),
+                      insecure=args.insecure)
     except RunFailed as exc:
         raise CliError(str(exc)) from None
     if bar is not None:
@@ -101,6 +105,10 @@ def run(args: argparse.Namespace) -> int:
     fresh_output_dir(out)
     if args.transport == "inproc" and args.clock == "realtime":
         raise CliError("--clock realtime: expected --transport zenoh (the in-process runner is lockstep), got inproc")
+    if args.transport == "zenoh" and args.insecure:
+        print("cmda run: INSECURE (--insecure): every node is a plain TCP peer without authentication; anyone who "
+              "can reach the coordinator's port can command the agents and read every message", file=sys.stderr,
+              flush=True)
     designs = design_all(exp)
     rows = assumptions.report(exp, designs)
     if not args.quiet:

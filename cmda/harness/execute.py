@@ -42,7 +42,7 @@ def execute(exp: Experiment, scenario_path: Path, work: Path, *, mode: str, tran
             time_scale: float, steps: int | None, viewer: str, zenoh_config: str | None,
             replay_links: str | None = None, designs: Mapping[str, AgentDesign] | None = None,
             progress: Callable[[int], None] | None = None, poll: Callable[[], None] | None = None,
-            keep_viewer: bool = False) -> ModeResult:
+            keep_viewer: bool = False, insecure: bool = False) -> ModeResult:
     """Run ``mode`` of ``exp`` with its records in ``work/nodes``; raises :class:`RunFailed`.
 
     ``progress(k)`` is called with the number of steps every agent has completed (in-process:
@@ -79,7 +79,7 @@ def execute(exp: Experiment, scenario_path: Path, work: Path, *, mode: str, tran
 
         launch = Launch(scenario_path, run_id, work, adapt=adapt, steps=steps, clock=clock, time_scale=time_scale,
                         viewer=viewer, zenoh_config=zenoh_config, seed=exp.seed, replay_links=replay_links,
-                        keep_viewer=keep_viewer)
+                        keep_viewer=keep_viewer, insecure=insecure)
         try:
             launch.run([a.id for a in exp.agents], on_progress=poll, on_step=progress)
         except LaunchFailed as exc:
@@ -89,7 +89,8 @@ def execute(exp: Experiment, scenario_path: Path, work: Path, *, mode: str, tran
     if c_meta.get("failed"):
         raise RunFailed(f"run failed: {c_meta['failed']}")
     traj = report.merge(exp, c_arr, agents)
-    met = report.build_metrics(exp, mode, transport, clock, traj, c_meta, agents)
+    security = "in-process" if transport == "inproc" else ("insecure" if insecure else "mtls+acl")
+    met = report.build_metrics(exp, mode, transport, clock, traj, c_meta, agents, extra={"security": security})
     warnings: tuple[str, ...] = ()
     if viewer != "none":
         met["dashboard"], warnings = check_recording(dash_report, no_report, traj, c_arr, [a.id for a in exp.agents])

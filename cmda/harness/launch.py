@@ -14,12 +14,20 @@ with ``--await-dashboard``: before its first telemetry it waits until its publis
 status says a subscriber is there (the coordinator does the same before it serves). Every wait is
 bounded; a dashboard that is not there in time is warned about, never waited for forever, since
 the run does not depend on it. The dashboard's closing report is ``logs/dashboard.json``.
+
+Secured by default: the launcher makes an ephemeral CA and one certificate per node in
+``<work>/certs`` (private keys mode 0600; the CA's key is never written; the folder is deleted
+when the run ends, whatever happens), the coordinator runs as a Zenoh router with mutual TLS and
+the run's access-control list on a free ``tls/127.0.0.1`` port, and the agents, the dashboard and
+the launcher's own session are its clients, each with its own certificate (docs/security.md).
+With ``insecure`` every node is a plain TCP peer, as before, and says so when it starts.
 """
 
 from __future__ import annotations
 
 import ctypes
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -114,17 +122,33 @@ class Launch:
     seed: int | None = None
     replay_links: str | None = None
     keep_viewer: bool = True  # serve: keep the web viewer up after the run until Ctrl-C
+    insecure: bool = False    # plain TCP peers instead of mutual TLS + ACL
     children: list[Child] = field(default_factory=list)
+    certs: object | None = None  # the run's certificates (cmda.transport.security.RunCerts) when secured
+
+    @property
+    def certs_dir(self) -> Path:
+        return self.work / "certs"
 
     def _cli(self, *args: str) -> list[str]:
         return [sys.executable, "-m", "cmda.cli", *args]
 
     def build(self, agent_ids: list[str]) -> str:
         port = free_port()
-        endpoint = f"tcp/127.0.0.1:{port}"
         nodes = self.work / "nodes"
         logs = self.work / "logs"
-        common = ["--run-id", self.run_id]
+        if self.insecure:
+            endpoint = f"tcp/127.0.0.1:{port}"
+            sec = ["--insecure"]
+            dash_sec = ["--insecure"]
+        else:
+            from cmda.transport.certs import write_run_certs
+
+            endpoint = f"tls/127.0.0.1:{port}"
+            self.certs = write_run_certs(self.certs_dir, agent_ids, ["dashboard", "launcher"], days=2)
+            sec = ["--tls", str(self.certs_dir)]
+            dash_sec = [*sec, "--observer", "dashboard"]
+        common = ["--run-id", self.run_id, *sec]
         if self.seed is not None:
             common += ["--seed", str(self.seed)]
         if self.replay_links:
@@ -136,7 +160,7 @@ class Launch:
         if self.viewer != "none":
             awaiting = ["--await-dashboard", str(AWAIT_DASHBOARD_S)]
         coord = self._cli("coordinator", str(self.scenario), *common, "--listen", endpoint, "--record-dir", str(nodes),
-                          "--clock", self.clock, *extra)
+                          "--clock", self.clock, "--time-scale", str(self.time_scale), *extra)
         if awaiting:
             coord += ["--await-dashboard", str(2 * AWAIT_DASHBOARD_S)]
         self.children.append(Child("coordinator", coord, logs / "coordinator.log"))
@@ -144,7 +168,7 @@ class Launch:
             rrd = self.work / "run.rrd"
             dash = self._cli("dashboard", "--run-id", self.run_id, "--connect", endpoint, "--viewer", self.viewer,
                              "--out", str(rrd), "--ready-file", str(logs / "dashboard.ready"),
-                             "--summary-file", str(self.summary_path))
+                             "--summary-file", str(self.summary_path), *dash_sec)
             if self.zenoh_config:
                 dash += ["--zenoh-config", self.zenoh_config]
             self.children.append(Child("dashboard", dash, logs / "dashboard.log", critical=False))
@@ -166,7 +190,14 @@ class Launch:
         from cmda.transport.zenoh import ZenohTransport
 
         try:
-            return ZenohTransport("launcher", listen=[], connect=[endpoint], config_file=self.zenoh_config)
+            if self.certs is None:
+                return ZenohTransport("launcher", listen=[], connect=[endpoint], config_file=self.zenoh_config)
+            from cmda.transport.security import client_settings
+
+            rc = self.certs
+            return ZenohTransport("launcher", settings=client_settings(rc.ca, rc.observers["launcher"], [endpoint],
+                                                                        open_timeout_s=10),
+                                  config_file=self.zenoh_config)
         except Exception as exc:  # noqa: BLE001 - zenoh.ZError and config errors
             raise LaunchFailed(f"the launcher could not open its Zenoh session to {endpoint} ({exc})") from None
 
@@ -274,6 +305,8 @@ class Launch:
                 tr.close()
             for c in reversed(self.children):
                 c.stop()
+            if self.certs is not None:  # ephemeral: no key of the run outlives it
+                shutil.rmtree(self.certs_dir, ignore_errors=True)
             for s, h in old.items():
                 signal.signal(s, h)
 

@@ -79,6 +79,8 @@ def agent_metrics(exp: Experiment, aid: str, traj: dict[str, np.ndarray], counte
         "fallback_steps": int(counters.get("fallback_steps", 0)),
         "round_trip_ms": counters.get("round_trip_ms", percentiles([])),
         "decode_errors": int(counters.get("decode_errors", 0)),
+        "rejected": dict(counters.get("rejected", {})),  # dropped messages per reason (docs/security.md)
+        "nonfinite_inputs": int(counters.get("nonfinite_inputs", 0)),
     }
 
 
@@ -91,7 +93,8 @@ def build_metrics(exp: Experiment, mode: str, transport: str, clock: str, traj: 
         "seed": exp.seed,
         "agents": {aid: agent_metrics(exp, aid, traj, agents[aid][1]) for aid in agents},
         "solve_ms": c_meta.get("solve_ms"), "step_ms": c_meta.get("step_ms"),
-        "coordinator": {"decode_errors": c_meta.get("decode_errors", 0),
+        "coordinator": {"decode_errors": c_meta.get("decode_errors", 0), "rejected": c_meta.get("rejected", {}),
+                        "incarnation": c_meta.get("incarnation"), "sessions": c_meta.get("sessions"),
                         "agents": c_meta.get("agents", {}), "events": c_meta.get("events", [])},
     }
     for aid in agents:

@@ -15,6 +15,7 @@ from typing import Any, Callable
 
 Callback = Callable[[str, bytes], None]
 LiveCallback = Callable[[str, bool], None]
+SessionCallback = Callable[[str, "str | None", bool], None]  # (session id, certificate identity, up)
 
 
 class Transport(ABC):
@@ -31,6 +32,10 @@ class Transport(ABC):
 
     @abstractmethod
     def watch_liveliness(self, pattern: str, callback: LiveCallback) -> Any: ...
+
+    def watch_sessions(self, callback: SessionCallback) -> Any:
+        """Report remote sessions connecting and leaving (a secured Zenoh router); not every transport can."""
+        raise NotImplementedError(f"{type(self).__name__}: no session events")
 
     @abstractmethod
     def close(self) -> None: ...

@@ -1,6 +1,14 @@
 """Eclipse Zenoh transport: the only module of cmda that imports ``zenoh``.
 
-Peer mode, multicast scouting off, explicit ``tcp/127.0.0.1:PORT`` endpoints by default.
+Two ways to configure a session:
+
+* plain (``--insecure``, and hand-started nodes without ``--tls``): peer mode, multicast scouting
+  off, explicit ``tcp/127.0.0.1:PORT`` endpoints by default (:func:`zenoh_config`);
+* secured: ``settings``, a flat ``{config path: JSON value}`` dict built by
+  :mod:`cmda.transport.security` (the coordinator a mutual-TLS router with an ACL, the others its
+  clients), written over the user's file if any; every key goes through ``insert_json5``, which
+  refuses an unknown key.
+
 Zenoh callbacks only enqueue; the node's own thread does the work (a slow callback would
 stall the whole session).
 
@@ -16,9 +24,10 @@ from __future__ import annotations
 import json
 import threading
 import time
+from collections.abc import Mapping
 from typing import Any
 
-from cmda.transport.base import Callback, LiveCallback, Transport
+from cmda.transport.base import Callback, LiveCallback, SessionCallback, Transport
 
 # retry a connect endpoint that is not up yet after 0.1, 0.2, 0.4, 0.5, 0.5, ... s
 CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}
@@ -60,14 +69,28 @@ def zenoh_config(*, listen: list[str] | None = None, connect: list[str] | None =
     return conf
 
 
+def settings_config(settings: Mapping[str, Any], config_file: str | None = None) -> Any:
+    """A ``zenoh.Config`` with ``settings`` written over the user's file (or Zenoh's defaults); an unknown key
+    raises ``zenoh.ZError``."""
+    import zenoh
+
+    conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    for key, value in settings.items():
+        conf.insert_json5(key, json.dumps(value))
+    return conf
+
+
 class ZenohTransport(Transport):
     def __init__(self, name: str, *, listen: list[str] | None = None, connect: list[str] | None = None,
-                 config_file: str | None = None):
+                 config_file: str | None = None, settings: Mapping[str, Any] | None = None):
+        """``settings`` (a secured session, :mod:`cmda.transport.security`) replace ``listen``/``connect``."""
         import zenoh
 
         self.name = name
         self._z = zenoh
-        self.session = zenoh.open(zenoh_config(listen=listen, connect=connect, config_file=config_file))
+        conf = (settings_config(settings, config_file) if settings is not None
+                else zenoh_config(listen=listen, connect=connect, config_file=config_file))
+        self.session = zenoh.open(conf)
         self._pubs: dict[str, Any] = {}
         self._handles: list[Any] = []
         self._lock = threading.Lock()
@@ -126,6 +149,18 @@ class ZenohTransport(Transport):
             callback(str(s.key_expr), s.kind == z.SampleKind.PUT)
 
         h = self.session.liveliness().declare_subscriber(pattern, on_sample, history=True)
+        self._handles.append(h)
+        return h
+
+    def watch_sessions(self, callback: SessionCallback) -> Any:
+        """``callback(zid, auth_identifier, up)`` for every remote session's link (the current ones first)."""
+        z = self._z
+
+        def on_event(ev: Any) -> None:
+            link = ev.link
+            callback(str(link.zid), link.auth_identifier or None, ev.kind == z.SampleKind.PUT)
+
+        h = self.session.info.declare_link_events_listener(on_event, history=True)
         self._handles.append(h)
         return h
 

@@ -7,6 +7,17 @@ import re
 ROOT = "cmda"
 COORDINATOR = "coordinator"  # the coordinator's node id and role (an agent may not take this id)
 _CHUNK = re.compile(r"[A-Za-z0-9_\-]{1,64}")
+_INCARNATION = re.compile(r"[0-9a-f]{16}")  # a coordinator's incarnation id: 64 random bits, lowercase hex
+
+
+def is_id(text: object) -> bool:
+    """A well-formed run id, node id or key chunk (1-64 characters of ``[A-Za-z0-9_-]``)."""
+    return isinstance(text, str) and _CHUNK.fullmatch(text) is not None
+
+
+def is_incarnation(text: object) -> bool:
+    """A well-formed coordinator incarnation id (16 lowercase hex digits)."""
+    return isinstance(text, str) and _INCARNATION.fullmatch(text) is not None
 
 
 def _check(part: str, what: str) -> str:
@@ -29,6 +40,19 @@ def telemetry(run: str, kind: str, sender: str) -> str:
 
 def alive(run: str, role: str, node: str) -> str:
     return f"{ROOT}/{_check(run, 'run id')}/alive/{role}/{_check(node, 'node id')}"
+
+
+def coordinator_token(run: str, incarnation: str) -> str:
+    """The liveliness token of one coordinator incarnation: ``cmda/<run>/alive/coordinator/<incarnation>``."""
+    if not is_incarnation(incarnation):
+        raise ValueError(f"incarnation: expected 16 lowercase hex digits, got {incarnation!r}")
+    return alive(run, COORDINATOR, incarnation)
+
+
+def incarnation_of(token_key: str) -> str | None:
+    """The incarnation id a coordinator token key names (None: its last chunk is not one)."""
+    last = last_chunk(token_key)
+    return last if is_incarnation(last) else None
 
 
 def all_obs(run: str) -> str:

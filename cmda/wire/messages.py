@@ -16,7 +16,7 @@ from typing import ClassVar
 
 import numpy as np
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2  # 2: Command.incarnation (the coordinator's incarnation id, issue #12)
 
 
 @dataclass(frozen=True)
@@ -46,10 +46,16 @@ class Observation:
 
 @dataclass(frozen=True)
 class Command:
-    """Coordinator -> agent: the whole planned sequence from ``start_step``."""
+    """Coordinator -> agent: the whole planned sequence from ``start_step``.
+
+    ``incarnation`` is the sending coordinator's incarnation id (16 hex digits, also the last chunk
+    of its liveliness token ``cmda/<run>/alive/coordinator/<incarnation>``); ``plan_id`` is ordered
+    per incarnation (an agent follows one incarnation at a time: ``agent/gate.py``).
+    """
 
     TYPE_ID: ClassVar[int] = 2
     header: Header
+    incarnation: str
     plan_id: int
     start_step: int
     u_plan: np.ndarray   # (N, m)   u^m_{s|s} .. u^m_{s+N-1|s}

@@ -8,6 +8,7 @@ real clock with no coordinator at all.
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 from pathlib import Path
 
@@ -17,7 +18,7 @@ import pytest
 from agent import buffer as buf
 from agent.core import AgentParams, step
 from agent.engine import AgentEngine
-from agent.node import LOST, AgentNode
+from agent.node import AgentNode
 from cmda.node.clock import LockstepClock, RealtimeClock
 from cmda.scenario.load import load_experiment
 from cmda.transport.inproc import InprocBus, InprocTransport
@@ -27,12 +28,16 @@ from cmda.wire.messages import PROTOCOL_VERSION, AgentTelemetry, Command, Envelo
 ROOT = Path(__file__).resolve().parents[3]
 RUN = "t-engine"
 EPS = 1e-6  # fake time is set this far past a tick, clear of rounding
-N = 4  # plan length of the scripted commands
+N = 4  # plan length of the scripted commands (the node tests' scenario has this horizon)
+INC = "0123456789abcdef"  # the scripted coordinator's incarnation
 
 
 @pytest.fixture(scope="module")
 def exp():
-    return load_experiment(str(ROOT / "scenarios" / "wingrock.yaml"))
+    """wing-rock with an MPC horizon of N (the agent node checks every plan against it)."""
+    e = load_experiment(str(ROOT / "scenarios" / "wingrock.yaml"))
+    agents = tuple(dataclasses.replace(a, mpc=dataclasses.replace(a.mpc, horizon=N)) for a in e.agents)
+    return dataclasses.replace(e, agents=agents)
 
 
 def params_of(exp, aid="a1") -> AgentParams:
@@ -47,7 +52,7 @@ def header(step: int, seq: int = 1, sender: str = keys.COORDINATOR) -> Header:
 def command(plan_id: int, start: int, *, m: int = 1, d: int = 2) -> Command:
     """Plan ``plan_id`` from ``start``: element ``i`` is ``plan_id + i / 10`` (recognisable in the records)."""
     u = (plan_id + np.arange(N) / 10.0).reshape(N, m)
-    return Command(header(start, seq=plan_id + 1), plan_id, start, u, np.zeros((N + 1, d)), np.full(d, 0.5),
+    return Command(header(start, seq=plan_id + 1), INC, plan_id, start, u, np.zeros((N + 1, d)), np.full(d, 0.5),
                    np.full(m, 0.25), True, 0.1, False)
 
 
@@ -147,12 +152,15 @@ class FakeTime:
 
 
 class Harness:
-    """One agent node on an in-process bus; what it publishes is decoded and kept by key kind."""
+    """One agent node on an in-process bus with the token of a scripted coordinator (incarnation INC); what it
+    publishes is decoded and kept by key kind."""
 
     def __init__(self, exp, clock, *, steps: int = 4, fallback: str | None = None):
         self.bus = InprocBus()
         self.out: list[object] = []
         InprocTransport(self.bus, "spy").subscribe(f"cmda/{RUN}/**", lambda k, p: self.out.append(codec.decode(p)))
+        self.token = keys.coordinator_token(RUN, INC)
+        self.bus.token(self.token, True)
         self.node = AgentNode(exp, "a1", InprocTransport(self.bus, "a1"), RUN, clock=clock, steps=steps)
         if fallback is not None:
             self.node.engine.fallback = fallback
@@ -166,6 +174,16 @@ class Harness:
         self.bus.pump()
         return n
 
+    def start(self) -> None:
+        """Start the node and let it take in the coordinator's token (nothing else is due yet)."""
+        self.node.start()
+        assert self.node.poll() == 1
+        self.bus.pump()
+
+    def lose(self) -> None:
+        """The coordinator's token disappears."""
+        self.bus.token(self.token, False)
+
     def observations(self) -> list[Observation]:
         return [m for m in self.out if isinstance(m, Observation)]
 
@@ -175,22 +193,22 @@ class Harness:
 
 def test_lockstep_window_closes_on_its_command_only(exp):
     h = Harness(exp, LockstepClock(exp.dt, 0.5))
-    h.node.start()
+    h.start()
     h.bus.pump()
     assert [o.header.step for o in h.observations()] == [0]
     assert h.poll() == 0 and h.node.engine.step == 0  # no deadline: it waits
-    h.feed(command(5, 2))  # a command for a later step is kept, it closes nothing
-    assert h.poll() == 1 and h.node.engine.step == 0
+    h.feed(command(5, 2))  # a command for a later step than the agent's own: dropped, it closes nothing
+    assert h.poll() == 1 and h.node.engine.step == 0 and h.node.rejected == {"step-window": 1}
     h.feed(command(0, 0))
     assert h.poll() == 1 and h.node.engine.step == 1
     assert [o.header.step for o in h.observations()] == [0, 1]  # the next observation follows at once
     tel = h.telemetry()
-    assert len(tel) == 1 and tel[0].source == buf.FALLBACK  # plan 5 (from step 2) is the newest: no element for 0
+    assert len(tel) == 1 and tel[0].source == buf.FRESH
 
 
 def test_lockstep_envelopes_release_what_arrived_by_the_cutoff(exp):
     h = Harness(exp, LockstepClock(exp.dt, 0.5), steps=4)  # cutoff(t) = (t + 0.5) * 0.05
-    h.node.start()
+    h.start()
 
     def env(step_: int, arrivals: list[float], cmd: Command | None) -> Envelope:
         a = np.asarray(arrivals, float)
@@ -211,7 +229,7 @@ def test_lockstep_envelopes_release_what_arrived_by_the_cutoff(exp):
 def test_realtime_ticks_deadlines_and_a_late_command(exp):
     ft = FakeTime()
     h = Harness(exp, RealtimeClock(0.1, 0.5, monotonic=ft, sleep=ft.sleep), steps=4)
-    h.node.start()
+    h.start()
     ft.t += 3.0
     assert h.poll() == 0 and h.node.engine.step == 0  # the join has no deadline (the governor solves)
     h.feed(command(0, 0))
@@ -251,7 +269,7 @@ def test_pacing_is_a_driver_setting_same_trajectory_under_both_clocks(exp):
         clock = LockstepClock(exp.dt, 0.5) if name == "lockstep" else RealtimeClock(0.1, 0.5, monotonic=ft,
                                                                                      sleep=ft.sleep)
         h = Harness(exp, clock, steps=6)
-        h.node.start()
+        h.start()
         for t in range(6):
             ft.t = max(ft.t, clock.tick_at(t) + 0.01)
             h.poll()  # realtime: opens the window of t at its tick
@@ -276,9 +294,9 @@ def test_pacing_is_a_driver_setting_same_trajectory_under_both_clocks(exp):
 
 def test_lost_coordinator_lockstep_plays_on_realtime_stays_paced(exp):
     h = Harness(exp, LockstepClock(exp.dt, 0.5), steps=6)
-    h.node.start()
+    h.start()
     h.feed(command(0, 0))
-    h.node.inbox.put((LOST, b""))
+    h.lose()
     h.poll()
     assert h.node.done and h.node.coordinator_lost
     assert list(h.node.arrays()["source"]) == [buf.FRESH, buf.PLAN, buf.PLAN, buf.PLAN, buf.FALLBACK, buf.FALLBACK]
@@ -286,9 +304,9 @@ def test_lost_coordinator_lockstep_plays_on_realtime_stays_paced(exp):
 
     ft = FakeTime()
     h = Harness(exp, RealtimeClock(0.1, 0.5, monotonic=ft, sleep=ft.sleep), steps=6)
-    h.node.start()
+    h.start()
     h.feed(command(0, 0))
-    h.node.inbox.put((LOST, b""))
+    h.lose()
     h.poll()
     assert h.node.coordinator_lost and h.node.engine.step == 1  # no time has passed: no step either
     ft.t += 0.06
@@ -296,10 +314,11 @@ def test_lost_coordinator_lockstep_plays_on_realtime_stays_paced(exp):
     assert h.node.engine.step == 2 and h.node.engine.deadline_misses == 1
     ft.t += 0.06  # past tick 2
     h.poll()
-    h.feed(command(2, 2))  # the coordinator is back
+    h.bus.token(h.token, True)  # the coordinator is back
+    h.feed(command(2, 2))
     h.poll()
     assert not h.node.coordinator_lost and h.node.engine.step == 3
-    assert any("coordinator back at step 2" in e["text"] for e in h.node.events)
+    assert any(f"coordinator incarnation {INC} back at step 2" in e["text"] for e in h.node.events)
 
 
 def test_poll_before_start_is_an_error(exp):

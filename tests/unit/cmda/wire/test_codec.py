@@ -55,8 +55,8 @@ def hdr(version=msg.PROTOCOL_VERSION) -> msg.Header:
 
 EXAMPLES = [
     msg.Observation(hdr(), np.array([1.0, -2.0]), np.array([0.5]), 3, 1, np.array([0.25]), 1, False),
-    msg.Command(hdr(), 9, 40, np.arange(6.0).reshape(3, 2), np.arange(8.0).reshape(4, 2), np.zeros(2), np.ones(2),
-                True, 1.5, False),
+    msg.Command(hdr(), "0123456789abcdef", 9, 40, np.arange(6.0).reshape(3, 2), np.arange(8.0).reshape(4, 2),
+                np.zeros(2), np.ones(2), True, 1.5, False),
     msg.AgentTelemetry(hdr(), 2.0, np.ones(2), np.zeros(2), np.ones(1), np.ones(1), np.zeros(1), np.ones(1),
                        np.arange(5.0).reshape(1, 5), 0.1, 0.2, 2, True, 3, float("nan")),
     msg.AgentInfo(hdr(), -np.ones(2), np.ones(2), -np.ones(1), np.ones(1), np.arange(5.0)[None], 0.05, 300),
@@ -131,7 +131,7 @@ def test_trailing_bytes_rejected(m):
         codec.decode(codec.encode(m) + b"\x00")
 
 
-@pytest.mark.parametrize("version", [0, 2, -1, 2**40])
+@pytest.mark.parametrize("version", [0, 1, 3, -1, 2**40])
 def test_wrong_protocol_version(version):
     m = dataclasses.replace(EXAMPLES[0], header=hdr(version))
     with pytest.raises(codec.DecodeError, match="protocol version"):

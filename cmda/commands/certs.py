@@ -1,0 +1,53 @@
+"""``cmda certs DIR --agents a1,a2``: a certificate authority and one certificate per node, for ``--tls DIR``.
+
+Writes ``ca.pem``, ``coordinator.pem/.key``, ``agent-<id>.pem/.key`` per agent and
+``observer-<name>.pem/.key`` per observer (private keys mode 0600, the directory 0700); the CA's
+private key is not kept unless ``--keep-ca-key``. ``--hosts`` adds the coordinator's addresses to
+every certificate's subjectAltName (agents on other machines verify the name they dial).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from cmda.commands.base import CliError, ExitCode
+
+
+def _names(text: str) -> list[str]:
+    return [s.strip() for s in text.split(",") if s.strip()]
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("dir", metavar="DIR", help="the directory to write (made with mode 0700; files in it are replaced)")
+    p.add_argument("--agents", required=True, metavar="A1,A2",
+                   help="the scenario's agent ids, comma-separated (one certificate each)")
+    p.add_argument("--observers", default="dashboard", metavar="NAMES",
+                   help="observers (read-only telemetry), comma-separated (default: dashboard)")
+    p.add_argument("--hosts", default="", metavar="H1,H2",
+                   help="the coordinator's addresses or DNS names the others dial, besides localhost and 127.0.0.1")
+    p.add_argument("--days", type=float, default=30.0, help="validity in days (default 30)")
+    p.add_argument("--keep-ca-key", action="store_true",
+                   help="also write ca.key (mode 0600), to add certificates later; by default it is discarded")
+
+
+def run(args: argparse.Namespace) -> int:
+    from cmda.transport.certs import DEFAULT_HOSTS, write_run_certs
+
+    agents, observers, hosts = _names(args.agents), _names(args.observers), _names(args.hosts)
+    if not agents:
+        raise CliError("--agents: expected a comma-separated list of agent ids, e.g. a1,a2, got none")
+    if not args.days > 0:
+        raise CliError(f"--days: expected > 0, got {args.days:g}")
+    try:
+        rc = write_run_certs(Path(args.dir), agents, observers, hosts=hosts, days=args.days,
+                             keep_ca_key=args.keep_ca_key)
+    except (OSError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+    kept = "its private key is in ca.key (0600)" if args.keep_ca_key else "its private key was not kept"
+    print(f"wrote {rc.ca} (the run's CA; {kept})")
+    for n in (rc.coordinator, *rc.agents.values(), *rc.observers.values()):
+        print(f"  {n.identity:28s} {n.cert.name}  {n.key.name} (0600)")
+    print(f"subjectAltName of every certificate: {', '.join(dict.fromkeys((*DEFAULT_HOSTS, *hosts)))}")
+    print("copy ca.pem and a node's own .pem and .key to its host; never another node's key")
+    return ExitCode.OK
