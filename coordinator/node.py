@@ -359,7 +359,7 @@ class CoordinatorNode(NodeBase):
                 "incarnation": self.incarnation,
                 "sessions": ({"impostor_attempts": self.sessions.impostor_attempts,
                               "unknown_sessions": self.sessions.unknown_sessions,
-                              "bound": sorted(security.bound_identities(self.sessions))}
+                              "bound": sorted(self.sessions.seen)}
                              if self.sessions is not None else None),
                 "events": self.events,
                 "links": {aid: {"down": link.counters()} for aid, link in self.downlinks.items()}}

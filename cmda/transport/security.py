@@ -305,6 +305,7 @@ class Sessions:
     connected: Mapping[str, tuple[str | None, str]] = field(default_factory=dict)  # zid -> (CN, kind)
     impostor_attempts: int = 0
     unknown_sessions: int = 0
+    seen: frozenset[str] = frozenset()                                     # identities that connected bound
 
 
 def classify(expected: Mapping[str, str], zid: str, identity: str | None) -> str:
@@ -322,7 +323,8 @@ def on_link(s: Sessions, zid: str, identity: str | None, up: bool) -> tuple[Sess
         kind = classify(s.expected, zid, identity)
         s2 = replace(s, connected={**s.connected, zid: (identity, kind)},
                      impostor_attempts=s.impostor_attempts + (kind == IMPOSTOR),
-                     unknown_sessions=s.unknown_sessions + (kind == UNKNOWN))
+                     unknown_sessions=s.unknown_sessions + (kind == UNKNOWN),
+                     seen=s.seen | {identity} if kind == BOUND and identity is not None else s.seen)
         if kind == BOUND:
             return s2, SessionEvent(kind, True, zid, identity, f"{identity} connected (session {zid})", "info")
         if kind == IMPOSTOR:

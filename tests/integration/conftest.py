@@ -8,8 +8,8 @@ Rules every test here follows:
   The leader is **not reaped before teardown** (its exit is observed with ``waitid(WNOWAIT)``),
   so its pid, and with it the process-group id, cannot be recycled by an unrelated process
   while the test runs: ``killpg`` only ever reaches processes the test started;
-* endpoints are ``tcp/127.0.0.1:<free port>`` (:func:`cmda.transport.free_port`), Zenoh
-  multicast scouting stays off (cmda's defaults, :func:`cmda.transport.zenoh_config`);
+* endpoints are ``tcp/127.0.0.1:<free port>`` (:func:`cmda.transport.free_port`), or ``tls/`` for
+  secured runs, Zenoh multicast scouting stays off (cmda's defaults, :func:`cmda.transport.zenoh_config`);
 * every wait has a deadline (:func:`wait_for`) and every test has ``@pytest.mark.timeout``.
 
 The plain helpers (Proc, wait_for, run_cli, TelemetryWatch, trajectory comparison) live in
@@ -75,15 +75,26 @@ def endpoint() -> str:
 
 @pytest.fixture
 def zsession():
-    """``zsession(connect_endpoint) -> zenoh.Session`` (cmda's defaults); closed at teardown."""
+    """``zsession(connect_endpoint, certs=None, observer="dashboard") -> zenoh.Session``; closed at teardown.
+
+    Without ``certs``: a plain peer with cmda's defaults. With ``certs`` (a ``cmda certs`` directory): a
+    mutual-TLS client of a secured coordinator, as observer ``observer`` (read-only telemetry).
+    """
     import zenoh
 
-    from cmda.transport.zenoh import zenoh_config
+    from cmda.transport.zenoh import settings_config, zenoh_config
 
     sessions: list[Any] = []
 
-    def _open(connect: str) -> Any:
-        s = zenoh.open(zenoh_config(connect=[connect]))
+    def _open(connect: str, certs: Path | None = None, observer: str = "dashboard") -> Any:
+        if certs is None:
+            s = zenoh.open(zenoh_config(connect=[connect]))
+        else:
+            from cmda.transport import security
+
+            rc = security.load_run_certs(certs)
+            s = zenoh.open(settings_config(security.client_settings(rc.ca, rc.observers[observer], [connect],
+                                                                    open_timeout_s=10)))
         sessions.append(s)
         return s
 
@@ -100,8 +111,8 @@ def telemetry(zsession):
     """``telemetry(connect_endpoint, run_id) -> TelemetryWatch``, undeclared at teardown."""
     watches: list[TelemetryWatch] = []
 
-    def _watch(connect: str, run: str) -> TelemetryWatch:
-        w = TelemetryWatch(zsession(connect), run)
+    def _watch(connect: str, run: str, certs: Path | None = None) -> TelemetryWatch:
+        w = TelemetryWatch(zsession(connect, certs), run)
         watches.append(w)
         return w
 

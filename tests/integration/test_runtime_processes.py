@@ -80,7 +80,12 @@ def test_lockstep_over_zenoh_gives_the_inproc_trajectories(tmp_path, inproc_refe
     print(f"\nzenoh lockstep vs inproc: max abs difference {diff:.3g} over all arrays")
     assert diff <= TOL
     met = json.loads((out / "metrics.json").read_text())
-    assert met["transport"] == "zenoh"
+    assert met["transport"] == "zenoh" and met["security"] == "mtls+acl"  # secured without any flag
+    sessions = met["coordinator"]["sessions"]
+    assert sessions["bound"] == ["agent-a1", "agent-a2"]
+    assert sessions["impostor_attempts"] == sessions["unknown_sessions"] == 0
+    assert not (out / "certs").exists()  # the run's keys did not outlive it
+    assert "mutual TLS on tls/127.0.0.1:" in (out / "logs" / "coordinator.log").read_text()
     assert met["clock"] == "lockstep"
     assert met["steps"] == STEPS
     for aid in AGENTS:
@@ -187,8 +192,15 @@ def _start_launcher(spawn, telemetry, tmp_path):
     coord_cmd = wait_for(nodes, 60, "the launcher's three nodes", watch=(p,))
     endpoint = coord_cmd[coord_cmd.index("--listen") + 1]
     run = coord_cmd[coord_cmd.index("--run-id") + 1]
-    assert endpoint.startswith("tcp/127.0.0.1:") and str(out) in " ".join(coord_cmd)
-    tel = telemetry(endpoint, run)
+    certs = Path(coord_cmd[coord_cmd.index("--tls") + 1])
+    assert endpoint.startswith("tls/127.0.0.1:") and str(out) in " ".join(coord_cmd)
+    # secured by default: an ephemeral CA in <out>.partial/certs, private keys 0600, no CA key
+    assert certs == out.with_name(out.name + ".partial") / "certs"
+    keys_ = sorted(certs.glob("*.key"))
+    assert {k.name for k in keys_} == {"coordinator.key", "agent-a1.key", "agent-a2.key", "observer-dashboard.key",
+                                       "observer-launcher.key"}
+    assert all(k.stat().st_mode & 0o777 == 0o600 for k in keys_) and certs.stat().st_mode & 0o777 == 0o700
+    tel = telemetry(endpoint, run, certs)  # --viewer none: the dashboard's identity is free for the test
     for aid in AGENTS:
         tel.wait_step(aid, 3, 60, watch=(p,))
     assert p.running
@@ -265,10 +277,11 @@ def _bad_observations(run: str) -> list[bytes]:
 def _bad_commands(run: str, step: int) -> list[bytes]:
     hdr = msg.Header(msg.PROTOCOL_VERSION + 98, run, "coordinator", 1, step, time.time())
     # a huge plan id and inputs: accepted, it would replace the plan and wreck the trajectory
-    cmd = msg.Command(hdr, 10**9, step, np.full((20, 1), 1e6), np.zeros((21, 2)), np.zeros(2), np.zeros(1),
+    inc = "0123456789abcdef"
+    cmd = msg.Command(hdr, inc, 10**9, step, np.full((20, 1), 1e6), np.zeros((21, 2)), np.zeros(2), np.zeros(1),
                       True, 0.0, False)
     good_hdr = msg.Header(msg.PROTOCOL_VERSION, run, "coordinator", 1, step, time.time())
-    truncated = codec.encode(msg.Command(good_hdr, 10**9, step, np.full((20, 1), 1e6), np.zeros((21, 2)),
+    truncated = codec.encode(msg.Command(good_hdr, inc, 10**9, step, np.full((20, 1), 1e6), np.zeros((21, 2)),
                                          np.zeros(2), np.zeros(1), True, 0.0, False))[:-1]
     return [codec.encode(cmd), b"\x00garbage", b"CM\x02\xff\xff", truncated, bytes(range(255, -1, -1))]
 
