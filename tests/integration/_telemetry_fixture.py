@@ -32,7 +32,7 @@ def _hdr(run: str, sender: str, seq: int, step: int, dt: float) -> msg.Header:
     return msg.Header(msg.PROTOCOL_VERSION, run, sender, seq, step, T0 + step * dt)
 
 
-def per_step(run: str, agents: list[str], step: int, *, dt: float = 0.01, seq: int = 0) -> list[tuple[str, bytes]]:
+def per_step(run: str, agents: list[str], step: int, *, dt: float = 0.01, seq: int = 1) -> list[tuple[str, bytes]]:
     """The telemetry of one step: per agent AgentTelemetry, CoordinatorTelemetry, two LinkTelemetry."""
     out = []
     t = step * dt
@@ -65,14 +65,14 @@ def preamble(run: str, agents: list[str], *, dt: float = 0.01, steps: int = 100)
     """AgentInfo (bounds, -W), DesignInfo (tightened sets) and a join event per agent."""
     out = []
     for n, a in enumerate(agents):
-        info = msg.AgentInfo(_hdr(run, a, 0, 0, dt), np.array([-2.0, -np.inf]), np.array([2.0, np.inf]),
+        info = msg.AgentInfo(_hdr(run, a, 1, 0, dt), np.array([-2.0, -np.inf]), np.array([2.0, np.inf]),
                              np.array([-1.0]), np.array([1.0]), np.array([[0.8 + 0.1 * n, -0.4]]), dt, steps)
         out.append((keys.telemetry(run, "agent_info", a), codec.encode(info)))
-        design = msg.DesignInfo(_hdr(run, "coordinator", 0, 0, dt), a, np.array([-1.8, -5.0]),
+        design = msg.DesignInfo(_hdr(run, "coordinator", 1, 0, dt), a, np.array([-1.8, -5.0]),
                                 np.array([1.8, 5.0]), np.array([-0.8]), np.array([0.8]), np.zeros((3, D)),
                                 np.zeros((2, M)))
         out.append((keys.telemetry(run, "design", a), codec.encode(design)))
-        ev = msg.Event(_hdr(run, "coordinator", 0, 0, dt), "info", f"agent {a} joined at step 0")
+        ev = msg.Event(_hdr(run, "coordinator", 1, 0, dt), "info", f"agent {a} joined at step 0")
         out.append((keys.telemetry(run, "event", "coordinator"), codec.encode(ev)))
     return out
 
