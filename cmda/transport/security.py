@@ -10,9 +10,10 @@ agents and observers are TLS clients (docs/security.md). Pure: no zenoh, no cryp
   Zenoh has no call to close a remote session, so *refuse* is the policy (not *replace*).
 * **The ACL** (:func:`build_acl`, default deny) lets each agent put only its own ``obs/<id>``,
   ``tel/*/<id>`` keys and declare only its own token, receive only ``cmd/<id>`` and the coordinator's
-  tokens; observers only subscribe (``tel/**``, tokens). The coordinator's own session is the router:
-  what it publishes (``cmd/*``, ``tel/design/*``, its token) is never ACL-checked on the way in, only
-  filtered on the way out to each remote, and no remote identity may publish those keys.
+  tokens; observers only subscribe (``tel/**``, tokens) and declare an ``alive/dashboard/*`` token.
+  The coordinator's own session is the router: what it publishes (``cmd/*``, ``tel/design/*``, its
+  token) is never ACL-checked on the way in, only filtered on the way out to each remote, and no
+  remote identity may publish those keys.
 * **Settings** (:func:`router_settings`, :func:`client_settings`) are flat ``{config path: JSON value}``
   dicts that :class:`cmda.transport.zenoh.ZenohTransport` applies with ``insert_json5`` (an unknown
   key raises, so a typo cannot silently weaken the configuration): ``tls/`` only, mTLS, names verified,
@@ -211,6 +212,8 @@ def build_acl(run: str, ids: Identities) -> dict[str, Any]:
             ("rx", ["put"], "egress", [_k(run, "tel", "**")]),
             ("watch", ["declare_liveliness_subscriber", "liveliness_query"], "ingress", [_k(run, "alive", "**")]),
             ("watch_rx", ["liveliness_token"], "egress", [_k(run, "alive", "**")]),
+            # the dashboard announces itself once subscribed (the launcher waits for it; docs/dashboard.md)
+            ("token", ["liveliness_token"], "ingress", [_k(run, "alive", "dashboard", "*")]),
         ])
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
