@@ -116,6 +116,11 @@ class CoordinatorNode(NodeBase):
             transport.watch_sessions(self._on_session)
         transport.declare_token(keys.coordinator_token(run_id, self.incarnation))
 
+    def agent_waiting(self) -> bool:
+        """Does the inbox hold anything from an agent (not only session link events)?"""
+        with self.inbox.mutex:
+            return any(not k.startswith(LINK) for k, _ in self.inbox.queue)
+
     def _on_session(self, zid: str, identity: str | None, up: bool) -> None:  # the transport's thread
         self.inbox.put((LINK + zid, (b"1" if up else b"0") + (identity or "").encode()))
 

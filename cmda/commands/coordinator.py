@@ -93,9 +93,9 @@ def run(args: argparse.Namespace) -> int:
               flush=True)
         if args.ready_file:
             Path(args.ready_file).write_text(f"{node.incarnation}\n")
-        # before its first telemetry, but never while an agent waits (anything in the inbox: an agent is here)
+        # before its first telemetry, but never while an agent waits (a message of an agent in the inbox)
         await_dashboard(tr, keys.telemetry(rid, "coordinator", keys.COORDINATOR), args.await_dashboard,
-                        "coordinator", stop, give_up=lambda: not node.inbox.empty())
+                        "coordinator", stop, give_up=node.agent_waiting)
         node.run(stop)
         if args.record_dir:
             node.save(Path(args.record_dir))

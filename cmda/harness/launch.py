@@ -1,13 +1,14 @@
 """``cmda run`` over Zenoh: start, supervise and stop one process per node, then merge.
 
-The coordinator listens on a free ``tcp/127.0.0.1`` port that is passed to every agent (and
-to the dashboard). Children die with the launcher (``PR_SET_PDEATHSIG``), Ctrl-C/SIGTERM are
+The coordinator listens on a free ``tls/127.0.0.1`` port (``tcp/`` with ``insecure``) that is
+passed to every agent (and to the dashboard). Children die with the launcher (``PR_SET_PDEATHSIG``), Ctrl-C/SIGTERM are
 forwarded, a child that fails is named and the others are stopped. Each node records to
 ``<out>/nodes``; the launcher merges those records into the same outputs as the in-process
 runner.
 
-Start order (docs/dashboard.md): the coordinator first, since it is the one that listens; the
-launcher's own Zenoh session (progress, readiness) waits until it is linked to it. Then the
+Start order (docs/dashboard.md): the coordinator first, since it is the one that listens; once it
+has written its ready file (it listens), the launcher's own Zenoh session (progress, readiness)
+opens and waits until it is linked to it. Then the
 dashboard, when there is one: the launcher waits for its ready file and for its liveliness token
 ``cmda/<run>/alive/dashboard/<id>``, declared once it has subscribed. Only then the agents, each
 with ``--await-dashboard``: before its first telemetry it waits until its publisher's matching
@@ -160,7 +161,8 @@ class Launch:
         if self.viewer != "none":
             awaiting = ["--await-dashboard", str(AWAIT_DASHBOARD_S)]
         coord = self._cli("coordinator", str(self.scenario), *common, "--listen", endpoint, "--record-dir", str(nodes),
-                          "--clock", self.clock, "--time-scale", str(self.time_scale), *extra)
+                          "--clock", self.clock, "--time-scale", str(self.time_scale),
+                          "--ready-file", str(logs / "coordinator.ready"), *extra)
         if awaiting:
             coord += ["--await-dashboard", str(2 * AWAIT_DASHBOARD_S)]
         self.children.append(Child("coordinator", coord, logs / "coordinator.log"))
@@ -265,6 +267,11 @@ class Launch:
             # the coordinator first: it is the one that listens on `endpoint`
             coord = next(c for c in self.children if c.name == "coordinator")
             coord.start()
+            # its ready file: it listens (a TLS client, unlike a peer, does not retry a port nobody listens on)
+            ready = self.work / "logs" / "coordinator.ready"
+            if not self._wait(ready.exists, COORDINATOR_UP_S, "the coordinator's ready file", coord, stop_requested):
+                raise LaunchFailed(f"the coordinator did not start serving within {COORDINATOR_UP_S:g} s:\n"
+                                   f"{coord.tail()}")
             tr = self._session(endpoint)
             if not self._wait(tr.linked, COORDINATOR_UP_S, "the coordinator's Zenoh session", coord, stop_requested):
                 raise LaunchFailed(f"the coordinator did not come up on {endpoint} within {COORDINATOR_UP_S:g} s:\n"
