@@ -53,3 +53,4 @@ nav:
   - Link emulation: netem.md
   - Dashboard: dashboard.md
   - Deployment: deployment.md
+  - Security: security.md
