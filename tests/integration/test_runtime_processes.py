@@ -82,7 +82,7 @@ def test_lockstep_over_zenoh_gives_the_inproc_trajectories(tmp_path, inproc_refe
     met = json.loads((out / "metrics.json").read_text())
     assert met["transport"] == "zenoh" and met["security"] == "mtls+acl"  # secured without any flag
     sessions = met["coordinator"]["sessions"]
-    assert sessions["bound"] == ["agent-a1", "agent-a2"]
+    assert sessions["bound"] == ["agent-a1", "agent-a2", "observer-launcher"]  # --viewer none: no dashboard
     assert sessions["impostor_attempts"] == sessions["unknown_sessions"] == 0
     assert not (out / "certs").exists()  # the run's keys did not outlive it
     assert "mutual TLS on tls/127.0.0.1:" in (out / "logs" / "coordinator.log").read_text()
