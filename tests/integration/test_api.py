@@ -23,9 +23,11 @@ STEPS = 40
 
 
 def _deterministic(obj: Any) -> Any:
-    """Metrics without wall-clock measurements (``*_ms`` percentiles, timed events)."""
+    """Metrics without wall-clock measurements (``*_ms`` percentiles, timed events) and per-process
+    random ids (the coordinator's ``incarnation``)."""
     if isinstance(obj, dict):
-        return {k: _deterministic(v) for k, v in obj.items() if not k.endswith("_ms") and k not in ("events",)}
+        return {k: _deterministic(v) for k, v in obj.items()
+                if not k.endswith("_ms") and k not in ("events", "incarnation")}
     if isinstance(obj, list):
         return [_deterministic(v) for v in obj]
     return obj
