@@ -54,3 +54,4 @@ nav:
   - Dashboard: dashboard.md
   - Deployment: deployment.md
   - Security: security.md
+  - Reliability: reliability.md

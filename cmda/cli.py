@@ -1,14 +1,17 @@
 """The ``cmda`` command line: dispatch to one module per subcommand (:mod:`cmda.commands`).
 
 ``cmda COMMAND [args]`` imports only the chosen command's module, builds its parser and runs
-it. The one ``except`` below turns a :class:`cmda.commands.base.CliError` into one line on
-stderr and exit code 2, and Ctrl-C into 130.
+it. The ``except`` below turns a :class:`cmda.commands.base.CliError` into one line on
+stderr and exit code 2, Ctrl-C into 130, and any other exception -- from cmda or from a solver it
+calls, for any input -- into one line naming its type and message, exit code 1 (``CMDA_DEBUG=1``
+prints the traceback as well).
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from cmda.commands import COMMANDS
@@ -43,10 +46,20 @@ def main(argv: list[str] | None = None) -> int:
         return int(mod.run(args) or 0)
     except CliError as exc:
         print(f"cmda: {exc}", file=sys.stderr)
-        return ExitCode.USAGE
+        return exc.code
     except KeyboardInterrupt:
         print("cmda: interrupted", file=sys.stderr)
         return ExitCode.INTERRUPTED
+    except Exception as exc:  # noqa: BLE001 - every other error is one line for the user, never a traceback
+        if os.environ.get("CMDA_DEBUG"):
+            import traceback
+
+            traceback.print_exc()
+        text = " ".join(str(exc).split()) or "no message"
+        if len(text) > 300:
+            text = text[:300] + "..."
+        print(f"cmda {top.command}: {type(exc).__name__}: {text}", file=sys.stderr)
+        return ExitCode.FAILED
 
 
 if __name__ == "__main__":

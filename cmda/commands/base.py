@@ -16,7 +16,11 @@ DEFAULT_TLS_ENDPOINT = "tls/127.0.0.1:7447"
 
 
 class CliError(Exception):
-    """An error for the user: printed as one line, exit code 2."""
+    """An error for the user: printed as one line; exit code ``code`` (2, usage, unless told)."""
+
+    def __init__(self, message: str, code: int = 2):
+        super().__init__(message)
+        self.code = int(code)
 
 
 class ExitCode(IntEnum):
@@ -174,3 +178,16 @@ def open_secure(name: str, args: argparse.Namespace, settings_of: Any, *, what: 
                 f"identity)")
         raise CliError(f"zenoh: could not open a mutual-TLS session as {what} on {', '.join(where)}{hint} "
                        f"({str(exc).splitlines()[0][:200]})") from None
+
+
+def design(exp: Any) -> Any:
+    """Every agent's offline design (bounds, sets, LQR terms); a failure is one line naming the agent."""
+    from coordinator.design import design_agent, nominal
+
+    out = {}
+    for i, a in enumerate(exp.agents):
+        try:
+            out[a.id] = design_agent(exp, nominal(a))
+        except Exception as exc:  # noqa: BLE001 - a DARE or tightening failure: one line for the user
+            raise CliError(f"{exp.source}: agents[{i}] ({a.id}): design: {type(exc).__name__}: {exc}") from None
+    return out

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from cmda.commands.base import ExitCode, load_experiment
+from cmda.commands.base import CliError, ExitCode, design, load_experiment
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -15,7 +15,11 @@ def run(args: argparse.Namespace) -> int:
     from cmda.harness import assumptions
 
     exp = load_experiment(args.scenario)
-    rows = assumptions.report(exp)
+    designs = design(exp)
+    try:
+        rows = assumptions.report(exp, designs)
+    except Exception as exc:  # noqa: BLE001 - a solver error in the report: one line naming it
+        raise CliError(f"{exp.source}: assumption report: {type(exc).__name__}: {exc}") from None
     print(f"scenario {exp.name} ({exp.source}):")
     print(assumptions.format_rows(rows))
     ok = sum(1 for r in rows if r.holds)

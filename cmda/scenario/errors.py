@@ -10,3 +10,12 @@ class ScenarioError(ValueError):
         self.source, self.path, self.message = source, path, message
         where = f"{source}: {path}: " if path else f"{source}: "
         super().__init__(where + message)
+
+
+def brief(value: object, limit: int = 60) -> str:
+    """A short excerpt of ``repr(value)`` for an error message (never the whole of a huge value)."""
+    return clip(repr(value), limit)
+
+
+def clip(text: str, limit: int = 300) -> str:
+    return text if len(text) <= limit else text[:limit] + f"... ({len(text)} characters)"

@@ -84,6 +84,19 @@ class RuntimePolicy:
     plan_buffer: bool = True
     observation_policy: str = "predict"  # predict | hold
     coordinator_timeout: float = 10.0
+    lease: float = 2.0                # Zenoh lease [s] of every node's session
+    run_timeout: float | None = None  # the coordinator's limit for the whole run [s]; None: none
+
+
+@dataclass(frozen=True)
+class VerdictPolicy:
+    """Thresholds of a run's verdict (``ok`` | ``degraded`` | ``failed``, :mod:`cmda.harness.verdict`)."""
+
+    state_tolerance: float = 1e-6
+    divergence_margin: float = 0.5
+    mpc_failure_rate: float = 0.0
+    deadline_miss_rate: float = 0.05
+    degrade_on_lost: bool = True
 
 
 @dataclass(frozen=True, eq=False)
@@ -121,6 +134,7 @@ class Experiment:
     epsilon: float
     runtime: RuntimePolicy
     agents: tuple[AgentSpec, ...]
+    verdict: VerdictPolicy = VerdictPolicy()
 
     @property
     def has_links(self) -> bool:

@@ -6,22 +6,30 @@ dimensions and the paper's hard requirements (``Gamma`` symmetric positive defin
 :class:`cmda.scenario.experiment.Experiment`.
 
 Every problem raises :class:`ScenarioError` whose message names the file and the YAML path,
-e.g. ``wingrock.yaml: agents[1].W: expected 1x5, got 1x4``.
+e.g. ``wingrock.yaml: agents[1].W: expected 1x5, got 1x4``, and shows at most a short excerpt
+of the offending value. The YAML is read within bounds (:mod:`cmda.scenario.yamlsafe`: file size,
+nesting, alias expansion, duplicate keys); every number must be finite, and a boolean is never a
+number (the schema is strict; ``links:`` has no boolean key at all).
 """
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
 import yaml
 from pydantic import ValidationError
 
-from cmda.scenario.errors import ScenarioError
+from cmda.scenario.errors import ScenarioError, brief, clip
 from cmda.scenario.experiment import Experiment
 from cmda.scenario.resolve import resolve
 from cmda.scenario.schema import ScenarioCfg
+from cmda.scenario.yamlsafe import MAX_FILE_BYTES, YamlLimit, load_yaml
 from netem.config import LinksConfig
+
+_KINDS = {bool: "a boolean", str: "a string", int: "an integer", float: "a number", list: "a list", dict: "a mapping",
+          type(None): "nothing (null)"}
 
 
 def _loc(loc: tuple[Any, ...], data: Any = None) -> str:
@@ -61,16 +69,52 @@ def _pydantic_error(source: str, err: ValidationError, data: Any = None) -> Scen
         return ScenarioError(source, path, "unknown key (expected one of the documented keys, see docs/scenarios.md)")
     if typ == "missing":
         return ScenarioError(source, path, "expected this key, got nothing")
+    kind = _KINDS.get(type(got), type(got).__name__)
+    if typ in ("int_type", "float_type", "bool_type", "string_type", "list_type", "dict_type"):
+        want = {"int_type": "an integer", "float_type": "a number", "bool_type": "a boolean (true/false)",
+                "string_type": "a string", "list_type": "a list", "dict_type": "a mapping"}[typ]
+        return ScenarioError(source, path, f"expected {want}, got {kind} {brief(got)}")
+    if typ in ("finite_number",):
+        return ScenarioError(source, path, f"expected a finite number, got {brief(got)}")
+    if typ == "too_long":
+        ctx = e.get("ctx", {})
+        return ScenarioError(source, path, f"expected at most {ctx.get('max_length')} entries, got "
+                                           f"{ctx.get('actual_length', 'more')}")
     msg = e.get("msg", "invalid").removeprefix("Value error, ")
     if "expected" not in msg:
-        msg = f"expected {msg[0].lower() + msg[1:]}, got {got!r}" if msg else f"invalid, got {got!r}"
+        msg = f"expected {msg[0].lower() + msg[1:]}, got {brief(got)}" if msg else f"invalid, got {brief(got)}"
     return ScenarioError(source, path, msg)
+
+
+def _values(data: Any, path: str = ""):
+    """Every scalar of a parsed document with its YAML path (iterative: depth is bounded already)."""
+    stack = [(path, data)]
+    while stack:
+        p, v = stack.pop()
+        if isinstance(v, dict):
+            stack.extend((f"{p}.{k}" if p else str(k), x) for k, x in v.items())
+        elif isinstance(v, list):
+            stack.extend((f"{p}[{i}]", x) for i, x in enumerate(v))
+        else:
+            yield p, v
+
+
+def _precheck(data: dict[str, Any], source: str) -> None:
+    """What the schema cannot say everywhere: no non-finite number anywhere, no boolean under ``links``."""
+    for p, v in _values(data):
+        if isinstance(v, float) and not math.isfinite(v):
+            raise ScenarioError(source, p, f"expected a finite number, got {v!r}")
+    if isinstance(data.get("links"), (dict, list)):
+        for p, v in _values(data["links"], "links"):
+            if isinstance(v, bool):
+                raise ScenarioError(source, p, f"expected a number or a name, got a boolean ({v!r})")
 
 
 def parse_experiment(data: Any, source: str = "<scenario>") -> Experiment:
     """A scenario given as a parsed mapping (what ``yaml.safe_load`` returns)."""
     if not isinstance(data, dict):
         raise ScenarioError(source, "", f"expected a mapping at the top level, got {type(data).__name__}")
+    _precheck(data, source)
     try:
         cfg = ScenarioCfg.model_validate(data)
     except ValidationError as err:
@@ -83,7 +127,7 @@ def parse_experiment(data: Any, source: str = "<scenario>") -> Experiment:
             e = _pydantic_error(source, err, cfg.links)
             raise ScenarioError(source, "links." + e.path if e.path else "links", e.message) from None
         except ValueError as err:
-            raise ScenarioError(source, "links", str(err)) from None
+            raise ScenarioError(source, "links", clip(str(err))) from None
     return resolve(cfg, source, links)
 
 
@@ -92,13 +136,20 @@ def read_scenario_data(path: str | Path) -> tuple[Any, str]:
     p = Path(path)
     source = p.name
     try:
+        size = p.stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise ScenarioError(source, "", f"expected a scenario file of at most {MAX_FILE_BYTES} bytes, got {size}")
         text = p.read_text()
     except FileNotFoundError:
         raise ScenarioError(source, "", f"expected a scenario file, got no file at {str(p)!r}") from None
-    except (IsADirectoryError, PermissionError, UnicodeDecodeError) as exc:
+    except (OSError, UnicodeDecodeError) as exc:
         raise ScenarioError(source, "", f"expected a readable YAML file, got {type(exc).__name__}") from None
     try:
-        data = yaml.safe_load(text)
+        data = load_yaml(text)
+    except YamlLimit as exc:
+        raise ScenarioError(source, "", str(exc)) from None
+    except RecursionError:
+        raise ScenarioError(source, "", "expected a document of bounded depth, got one too deep to read") from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "?"

@@ -14,7 +14,7 @@ import numpy as np
 
 from cmda import models as M
 from cmda.models import Box
-from cmda.scenario.errors import ScenarioError
+from cmda.scenario.errors import ScenarioError, brief
 from cmda.scenario.experiment import (
     AgentSpec,
     AutoTightening,
@@ -25,8 +25,10 @@ from cmda.scenario.experiment import (
     NoTightening,
     RuntimePolicy,
     Tightening,
+    VerdictPolicy,
 )
 from cmda.scenario.schema import (
+    MAX_GOVERNOR_HORIZON,
     BoxCfg,
     CstrModelCfg,
     LinearModelCfg,
@@ -49,7 +51,7 @@ def as_matrix(value: Any, rows: int, cols: int, path: str, source: str, *, squar
     try:
         a = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
-        raise ScenarioError(source, path, f"expected a {rows}x{cols} matrix of numbers, got {value!r}") from None
+        raise ScenarioError(source, path, f"expected a {rows}x{cols} matrix of numbers, got {brief(value)}") from None
     if not np.all(np.isfinite(a)):
         raise ScenarioError(source, path, "expected finite numbers, got inf/nan")
     if square_shortcuts and rows == cols:
@@ -176,8 +178,37 @@ def _tightening(cfg: ScenarioCfg, model: M.Model, Q_mpc: np.ndarray, R_mpc: np.n
     return NoTightening()
 
 
+MAX_MPC_STATE_ROWS = 4000   # mpc.horizon x state dimension (the condensed prediction matrix has its square / m)
+MAX_MPC_INPUTS = 1000       # mpc.horizon x input dimension (the condensed QP's variables)
+MAX_GOVERNOR_VARS = 100_000  # governor.horizon x (state + input dimension) (a sparse QP / NLP)
+
+
+def _dims(model: Any) -> tuple[int, int]:
+    """State and input dimension of a model configuration, before anything is built."""
+    if isinstance(model, LinearModelCfg):
+        return len(model.A), (len(model.B[0]) if model.B and isinstance(model.B[0], list) else 0)
+    if isinstance(model, PluginModelCfg):
+        return model.state_dim, model.input_dim
+    return 2, 1  # cstr
+
+
+def _check_sizes(cfg: ScenarioCfg, source: str) -> None:
+    """Products of sizes that decide how much is built (checked before any model or solver exists)."""
+    for i, a in enumerate(cfg.agents):
+        d, m = _dims(a.model or cfg.model)
+        where = f"agents[{i}].model" if a.model is not None else "model"
+        N, Ng = cfg.mpc.horizon, cfg.governor.horizon
+        if N * d > MAX_MPC_STATE_ROWS or N * m > MAX_MPC_INPUTS:
+            raise ScenarioError(source, "mpc.horizon", f"expected mpc.horizon x state dimension <= {MAX_MPC_STATE_ROWS}"
+                                f" and x input dimension <= {MAX_MPC_INPUTS}, got {N} x {d} and {N} x {m} ({where})")
+        if Ng * (d + m) > MAX_GOVERNOR_VARS:
+            raise ScenarioError(source, "governor.horizon", f"expected governor.horizon x (state + input dimension) "
+                                f"<= {MAX_GOVERNOR_VARS}, got {Ng} x {d + m} ({where})")
+
+
 def resolve(cfg: ScenarioCfg, source: str, links: Any = None) -> Experiment:
     """Build every agent's arrays, models and settings once; raise :class:`ScenarioError` on the first problem."""
+    _check_sizes(cfg, source)
     G = cfg.adaptation.Gamma
     agents: list[AgentSpec] = []
     seen: set[str] = set()
@@ -235,13 +266,18 @@ def resolve(cfg: ScenarioCfg, source: str, links: Any = None) -> Experiment:
             raise ScenarioError(source, "mpc.solver", f"expected ipopt, sqp or rti for a nonlinear model "
                                 f"({solver!r} solves the linear model's QP), got {solver!r}")
         mpc = MpcSettings(cfg.mpc.horizon, Q_mpc, R_mpc, Qf, float(cfg.mpc.beta), cfg.mpc.max_iter, solver)
-        gov = GovernorSettings(cfg.governor.horizon, Q_gov, R_gov, cfg.governor.max_horizon)
+        max_h = cfg.governor.max_horizon or min(10 * cfg.governor.horizon, MAX_GOVERNOR_HORIZON)
+        gov = GovernorSettings(cfg.governor.horizon, Q_gov, R_gov, max(max_h, cfg.governor.horizon))
         agent_links = links.resolve(a.id) if links is not None else None
         agents.append(AgentSpec(a.id, i, _frozen(x0), _frozen(W), float(a.w_bound), model, feats, _frozen_box(X),
                                 _frozen_box(U), _frozen(x_e), _frozen(u_e), mpc, gov, tightening, agent_links))
     name = cfg.name or Path(source).stem
     assert Gamma is not None  # at least one agent (schema min_length=1)
     rt = cfg.runtime
-    runtime = RuntimePolicy(rt.deadline, rt.fallback, rt.plan_buffer, rt.observation_policy, rt.coordinator_timeout)
+    runtime = RuntimePolicy(rt.deadline, rt.fallback, rt.plan_buffer, rt.observation_policy, rt.coordinator_timeout,
+                            rt.lease, rt.run_timeout)
+    v = cfg.verdict
+    verdict = VerdictPolicy(v.state_tolerance, v.divergence_margin, v.mpc_failure_rate, v.deadline_miss_rate,
+                            v.degrade_on_lost)
     return Experiment(name, source, cfg.description, float(cfg.dt), int(cfg.steps), int(cfg.seed), _frozen(Gamma),
-                      float(cfg.adaptation.epsilon), runtime, tuple(agents))
+                      float(cfg.adaptation.epsilon), runtime, tuple(agents), verdict)

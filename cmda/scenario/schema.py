@@ -2,6 +2,11 @@
 
 Only :mod:`cmda.scenario.load` and :mod:`cmda.scenario.resolve` use these classes: the rest of
 cmda reads the resolved :class:`cmda.scenario.experiment.Experiment`.
+
+Strict and bounded (docs/reliability.md, "scenario files"): numbers must be numbers (a YAML
+boolean is not 1, a string is not a number), finite, and every size that decides how much is
+built -- horizons, state/input/feature dimensions, matrix rows, agents -- has an upper bound
+(the ``MAX_*`` constants), checked before anything is built.
 """
 
 from __future__ import annotations
@@ -9,16 +14,28 @@ from __future__ import annotations
 import re
 from typing import Annotated, Any, Literal, Union
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from cmda import models as M
 
+MAX_STATE_DIM = 64
+MAX_INPUT_DIM = 16
+MAX_FEATURES = 256
+MAX_MPC_HORIZON = 500
+MAX_GOVERNOR_HORIZON = 5000
+MAX_AGENTS = 1000
+MAX_STEPS = 100_000_000
+MAX_TEXT = 10_000
+_ROW = max(MAX_STATE_DIM, MAX_FEATURES)
+
 Number = float
-MatrixLike = Union[float, list[float], list[list[float]]]
+Vector = Annotated[list[float], Field(max_length=_ROW)]
+MatrixLike = Union[float, Vector, Annotated[list[Vector], Field(max_length=_ROW)]]
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # strict: no bool-for-number, no string-for-number; allow_inf_nan=False: every float is finite
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
 
 # --------------------------------------------------------------------------- schema
@@ -26,8 +43,8 @@ class _Strict(BaseModel):
 
 class LinearModelCfg(_Strict):
     kind: Literal["linear"]
-    A: list[list[float]]
-    B: list[list[float]]
+    A: Annotated[list[Annotated[list[float], Field(max_length=MAX_STATE_DIM)]], Field(max_length=MAX_STATE_DIM)]
+    B: Annotated[list[Annotated[list[float], Field(max_length=MAX_INPUT_DIM)]], Field(max_length=MAX_STATE_DIM)]
 
 
 class CstrModelCfg(_Strict):
@@ -38,10 +55,10 @@ class CstrModelCfg(_Strict):
 
 class PluginModelCfg(_Strict):
     kind: Literal["plugin"]
-    function: str
-    state_dim: int = Field(ge=1)
-    input_dim: int = Field(ge=1)
-    substeps: int | None = Field(None, ge=1, description="if set, `function` is an ODE integrated by RK4")
+    function: str = Field(max_length=200)
+    state_dim: int = Field(ge=1, le=MAX_STATE_DIM)
+    input_dim: int = Field(ge=1, le=MAX_INPUT_DIM)
+    substeps: int | None = Field(None, ge=1, le=1000, description="if set, `function` is an ODE integrated by RK4")
     linear: bool = False
     params: dict[str, Any] = Field(default_factory=dict)
 
@@ -64,8 +81,8 @@ class WingrockFeaturesCfg(_Strict):
 
 class PluginFeaturesCfg(_Strict):
     kind: Literal["plugin"]
-    function: str
-    feature_dim: int = Field(ge=1)
+    function: str = Field(max_length=200)
+    feature_dim: int = Field(ge=1, le=MAX_FEATURES)
     time_dependent: bool = True
     params: dict[str, Any] = Field(default_factory=dict)
 
@@ -74,8 +91,8 @@ FeaturesCfg = Annotated[Union[SinTFeaturesCfg, WingrockFeaturesCfg, PluginFeatur
 
 
 class BoxCfg(_Strict):
-    lo: list[float]
-    hi: list[float]
+    lo: Vector
+    hi: Vector
 
 
 class ConstraintsCfg(_Strict):
@@ -84,15 +101,15 @@ class ConstraintsCfg(_Strict):
 
 
 class EquilibriumCfg(_Strict):
-    x: list[float]
-    u: list[float]
+    x: Vector
+    u: Vector
 
 
 class GovernorCfg(_Strict):
-    horizon: int = Field(ge=1)
+    horizon: int = Field(ge=1, le=MAX_GOVERNOR_HORIZON)
     Q: MatrixLike = 1.0
     R: MatrixLike = 1.0
-    max_horizon: int | None = Field(None, ge=1,
+    max_horizon: int | None = Field(None, ge=1, le=MAX_GOVERNOR_HORIZON,
                                     description="longest horizon tried when reporting the shortest feasible one")
 
 
@@ -117,12 +134,12 @@ TighteningCfg = Annotated[Union[TighteningGivenCfg, TighteningAutoCfg, Tightenin
 
 
 class MpcCfg(_Strict):
-    horizon: int = Field(ge=1)
+    horizon: int = Field(ge=1, le=MAX_MPC_HORIZON)
     Q: MatrixLike = 1.0
     R: MatrixLike = 1.0
     Qf: MatrixLike | Literal["lqr"] = "lqr"
     beta: float = Field(1.0, ge=1.0)
-    max_iter: int = Field(200, ge=1, description="iteration limit of ipopt and sqp")
+    max_iter: int = Field(200, ge=1, le=100_000, description="iteration limit of ipopt and sqp")
     solver: Literal["auto", "ipopt", "sqp", "rti", "daqp", "osqp"] = Field(
         "auto", description="auto: daqp for a linear model, ipopt otherwise (docs/performance.md)")
 
@@ -140,8 +157,8 @@ class AdaptationCfg(_Strict):
 
 
 class AgentCfg(_Strict):
-    id: str
-    x0: list[float]
+    id: str = Field(max_length=200)
+    x0: Vector
     W: MatrixLike
     w_bound: float = Field(description="bound on ||W||_F known to the coordinator (it never reads W)")
     model: ModelCfg | None = None
@@ -172,16 +189,41 @@ class RuntimeCfg(_Strict):
     fallback: Literal["zero", "hold", "adaptive-only"] = "hold"
     plan_buffer: bool = True
     observation_policy: Literal["predict", "hold"] = "predict"
+    lease: float = Field(2.0, ge=0.1, le=3600.0,
+                         description="Zenoh lease [s]: a frozen or vanished node is noticed after about this long")
     coordinator_timeout: float = Field(
-        10.0, gt=0, description="seconds an agent waits in lockstep before it declares its coordinator lost")
+        10.0, gt=0, le=86_400.0,
+        description="seconds of silence while waiting without a deadline before an agent declares its coordinator "
+                    "lost (>= lease)")
+    run_timeout: float | None = Field(None, gt=0, le=1e7, description="seconds the coordinator serves before it "
+                                      "stops waiting for agents that have not finished (none: no limit)")
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "RuntimeCfg":
+        if self.coordinator_timeout < self.lease:
+            raise ValueError(f"expected coordinator_timeout >= lease (silence must not declare a loss sooner than "
+                             f"liveliness would), got coordinator_timeout = {self.coordinator_timeout:g} s < "
+                             f"lease = {self.lease:g} s")
+        return self
+
+
+class VerdictCfg(_Strict):
+    """When a run is ``ok``, ``degraded`` or ``failed`` (docs/reliability.md)."""
+
+    state_tolerance: float = Field(1e-6, ge=0, description="failed: a state left X by more than this")
+    divergence_margin: float = Field(0.5, ge=0, le=1000, description="agents report divergence outside X widened "
+                                     "by this fraction of its width on each side")
+    mpc_failure_rate: float = Field(0.0, ge=0, le=1, description="degraded: more failed MPC solves than this")
+    deadline_miss_rate: float = Field(0.05, ge=0, le=1, description="degraded: more deadline misses than this")
+    degrade_on_lost: bool = True  # degraded: an agent lost its coordinator, or the coordinator an agent
 
 
 class ScenarioCfg(_Strict):
-    name: str | None = None
-    description: str = ""
-    dt: float = Field(gt=0)
-    steps: int = Field(ge=1)
-    seed: int = 0
+    name: str | None = Field(None, max_length=200)
+    description: str = Field("", max_length=MAX_TEXT)
+    dt: float = Field(gt=0, le=3600.0)
+    steps: int = Field(ge=1, le=MAX_STEPS)
+    seed: int = Field(0, ge=0, le=2**63 - 1)
     model: ModelCfg
     features: FeaturesCfg
     constraints: ConstraintsCfg
@@ -190,6 +232,7 @@ class ScenarioCfg(_Strict):
     tightening: TighteningCfg
     mpc: MpcCfg
     adaptation: AdaptationCfg
-    agents: list[AgentCfg] = Field(min_length=1)
+    agents: list[AgentCfg] = Field(min_length=1, max_length=MAX_AGENTS)
     runtime: RuntimeCfg = Field(default_factory=RuntimeCfg)
+    verdict: VerdictCfg = Field(default_factory=VerdictCfg)
     links: Any = None  # validated by netem.config.LinksConfig below

@@ -1,4 +1,4 @@
-# expect: adaptation.Gamma: expected finite numbers
+# expect: adaptation.Gamma[0][0]: expected a finite number, got nan
 name: wr-test
 dt: 0.05
 steps: 20
