@@ -84,7 +84,7 @@ def _scenario_file(experiment: Experiment, work: Path) -> Path:
 def run(experiment: Experiment, *, transport: Transport = "inproc", clock: Clock = "lockstep",
         steps: int | None = None, compare: bool = False, adapt: bool = True, viewer: Viewer = "none",
         out: str | Path | None = None, time_scale: float = 1.0, zenoh_config: str | None = None,
-        replay_links: str | Path | None = None) -> Result | Comparison:
+        replay_links: str | Path | None = None, insecure: bool = False) -> Result | Comparison:
     """Run an experiment and return its :class:`Result` (a :class:`Comparison` with ``compare=True``).
 
     - ``transport``: ``"inproc"`` (every node in this process, deterministic) or ``"zenoh"``
@@ -94,7 +94,8 @@ def run(experiment: Experiment, *, transport: Transport = "inproc", clock: Clock
     - ``compare``: adaptive and baseline with the same seed; ``adapt=False``: the baseline alone;
     - ``viewer``: the Rerun dashboard, as ``cmda run --viewer`` (``"save"`` writes
       ``<out>/run.rrd``, so it needs ``out``); ``"notebook"`` shows the recording inline;
-    - ``out``: also write the run folder there, as ``cmda run --out`` (plus ``scenario.yaml``).
+    - ``out``: also write the run folder there, as ``cmda run --out`` (plus ``scenario.yaml``);
+    - ``insecure``: Zenoh without TLS and access control (``cmda run --insecure``; secured by default).
     """
     from cmda.harness import assumptions
     from cmda.harness.execute import RunFailed, execute, replay_dir
@@ -135,7 +136,7 @@ def run(experiment: Experiment, *, transport: Transport = "inproc", clock: Clock
                 r = execute(exp, scenario_path, work, mode=mode, transport=transport, clock=clock,
                             time_scale=time_scale, steps=steps, viewer=dash_mode, zenoh_config=zenoh_config,
                             replay_links=replay_dir(str(replay_links) if replay_links else None, mode),
-                            designs=designs)
+                            designs=designs, insecure=insecure)
             except RunFailed as exc:
                 raise RunError(str(exc)) from None
             rrd = (work / "run.rrd").read_bytes() if viewer != "none" and (work / "run.rrd").is_file() else None

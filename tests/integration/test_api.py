@@ -165,8 +165,9 @@ def test_notebook_viewer_gets_the_recording(tmp_path: Path):
 def test_zenoh_transport_gives_the_inproc_trajectories():
     # a changed experiment (no file of its own): the nodes load the data the API writes for them
     exp = cmda.load(WINGROCK).with_seed(2).with_agents(a1={"x0": [-8.0, 4.0]})
-    z = cmda.run(exp, transport="zenoh", steps=15)
+    z = cmda.run(exp, transport="zenoh", steps=15)  # secured (TLS + ACL), as cmda run
     i = cmda.run(exp, steps=15)
     assert z.metrics.transport == "zenoh" and i.metrics.transport == "inproc"
     _same_arrays(z.arrays, i.arrays)
+    _same_arrays(cmda.run(exp, transport="zenoh", steps=15, insecure=True).arrays, i.arrays)
     assert np.array_equal(z.arrays["a1/x"][0], [-8.0, 4.0])
