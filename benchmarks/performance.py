@@ -91,7 +91,7 @@ def markdown(res: dict[str, Any]) -> str:
                   "| solver | cost | rel. to exact | median ms | p99 ms | x do-mpc | failures | iterations (median) "
                   "| ignited |", "|---|---|---|---|---|---|---|---|---|"]
             for k, s in c["solvers"].items():
-                name = f"**{k}**" if k == res.get("default", {}).get("equilibrium", {}).get("default") else k
+                name = f"**{k}**" if k == res.get("default", {}).get(c["terminal"], {}).get("default") else k
                 L.append(f"| {name} | {s['cost']:.6g} | {s['rel_cost_vs_exact']:+.2e} | "
                          f"{s['solve_ms']['median']:.3g} | {s['solve_ms']['p99']:.3g} | "
                          f"{_ratio(s['do_mpc_over_this_median'])} | {s['failures']} | "
