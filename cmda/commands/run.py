@@ -3,20 +3,23 @@
 Over Zenoh by default (one process per node, :mod:`cmda.harness.launch`), or in-process.
 ``--compare`` runs adaptive and baseline with the same scenario and seed. The outputs are
 written into ``DIR.partial`` and renamed to ``DIR`` only when everything succeeded; a run
-that fails leaves ``DIR.failed`` (logs only).
+that fails leaves ``DIR.failed`` (logs only; ``DIR.failed.2``, ... if that exists). One run per
+folder: ``DIR.partial`` is created exclusively and locked for the whole run (a second run on the
+same ``--out`` refuses); nothing the run did not create is ever deleted (docs/reliability.md).
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime as _dt
-import shutil
+import errno
+import os
 import signal
 import sys
 from pathlib import Path
 from typing import Any
 
-from cmda.commands.base import CliError, fresh_output_dir, load_experiment, positive_steps
+from cmda.commands.base import CliError, ExitCode, fresh_output_dir, load_experiment, positive_steps
 
 
 def add_arguments(r: argparse.ArgumentParser) -> None:
@@ -76,14 +79,18 @@ def _execute_mode(exp: Any, args: argparse.Namespace, work: Path, mode: str, des
             bar.refresh()
 
     try:
+        replay = replay_dir(args.replay_links, mode)
+    except RunFailed as exc:  # a bad --replay-links: a usage error (exit status 2)
+        raise CliError(str(exc)) from None
+    try:
         res = execute(exp, Path(args.scenario), work, mode=mode, transport=args.transport, clock=args.clock,
                       time_scale=args.time_scale, steps=args.steps, viewer=args.viewer,
-                      zenoh_config=args.zenoh_config, replay_links=replay_dir(args.replay_links, mode),
+                      zenoh_config=args.zenoh_config, replay_links=replay,
                       designs=designs, progress=None if args.quiet else progress, poll=poll,
                       keep_viewer=args.keep_viewer or (not args.quiet and sys.stdin.isatty()),
                       insecure=args.insecure)
-    except RunFailed as exc:
-        raise CliError(str(exc)) from None
+    except RunFailed as exc:  # the run started and did not complete: exit status 1
+        raise CliError(str(exc), ExitCode.FAILED) from None
     if bar is not None:
         bar.n = total
         bar.refresh()
@@ -91,6 +98,90 @@ def _execute_mode(exp: Any, args: argparse.Namespace, work: Path, mode: str, des
     for w in res.warnings:  # the recording asked for holds no data, or misses steps
         print(f"cmda: warning: {mode}: {w}", file=sys.stderr, flush=True)
     return res
+
+
+class _OutDir:
+    """``DIR.partial`` for one run: created exclusively, locked while the run writes, then renamed."""
+
+    def __init__(self, out: Path):
+        self.out = out
+        self.work = out.with_name(out.name + ".partial")
+        self._lock: Any = None
+
+    def create(self) -> None:
+        import fcntl
+
+        try:
+            self.work.parent.mkdir(parents=True, exist_ok=True)
+            os.mkdir(self.work)
+        except FileExistsError:
+            if self._locked_by_other():
+                raise CliError(f"--out: another cmda run is writing {str(self.out)!r} (its {self.work.name} is locked);"
+                               f" nothing was changed") from None
+            raise CliError(f"--out: {str(self.work)!r} exists (left by a run that did not finish?); remove it or "
+                           f"choose another --out (nothing was changed)") from None
+        except OSError as exc:
+            raise CliError(f"--out: cannot create {str(self.work)!r} ({exc.strerror or exc})") from None
+        try:
+            self._lock = open(self.work / ".lock", "w")
+            fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            self._lock.write(f"{os.getpid()}\n")
+            self._lock.flush()
+        except OSError as exc:
+            raise CliError(f"--out: cannot lock {str(self.work)!r} ({exc.strerror or exc})") from None
+
+    def _locked_by_other(self) -> bool:
+        import fcntl
+        import time
+
+        t_end = time.monotonic() + 1.0  # a run that has just made the folder locks it within microseconds
+        while not (self.work / ".lock").exists() and time.monotonic() < t_end:
+            time.sleep(0.02)
+        try:
+            with open(self.work / ".lock") as fh:
+                try:
+                    fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except BlockingIOError:
+                    return True
+                fcntl.flock(fh, fcntl.LOCK_UN)
+                return False
+        except OSError:
+            return False  # no lock file a second after: a folder left by the user or by an older run
+
+    def _unlock(self) -> None:
+        if self._lock is not None:
+            try:
+                os.unlink(self.work / ".lock")
+            except OSError:
+                pass
+            self._lock.close()
+            self._lock = None
+
+    def commit(self) -> None:
+        """``DIR.partial`` -> ``DIR`` (an empty ``DIR`` made by the user is replaced, a non-empty one kept)."""
+        self._unlock()
+        try:
+            os.rename(self.work, self.out)
+        except OSError as exc:
+            if exc.errno in (errno.ENOTEMPTY, errno.EEXIST, errno.ENOTDIR):
+                kept = self.fail()
+                raise CliError(f"--out: {str(self.out)!r} appeared meanwhile and is not empty; the results are in "
+                               f"{str(kept)!r}") from None
+            raise CliError(f"--out: cannot rename {str(self.work)!r} to {str(self.out)!r} ({exc.strerror})") from None
+
+    def fail(self) -> Path:
+        """``DIR.partial`` -> the first free ``DIR.failed``, ``DIR.failed.2``, ... (nothing is deleted)."""
+        self._unlock()
+        for i in range(1, 1000):
+            cand = self.out.with_name(self.out.name + (".failed" if i == 1 else f".failed.{i}"))
+            if cand.exists():
+                continue
+            try:
+                os.rename(self.work, cand)
+                return cand
+            except OSError:
+                continue
+        return self.work
 
 
 def run(args: argparse.Namespace) -> int:
@@ -102,7 +193,10 @@ def run(args: argparse.Namespace) -> int:
     _sigterm_as_interrupt()
     exp = load_experiment(args.scenario, args.seed)
     out = Path(args.out) if args.out else Path("runs") / f"{exp.name}-{_dt.datetime.now():%Y%m%d-%H%M%S}"
-    fresh_output_dir(out)
+    try:
+        fresh_output_dir(out)
+    except OSError as exc:
+        raise CliError(f"--out: cannot read {str(out)!r} ({exc.strerror or exc})") from None
     if args.transport == "inproc" and args.clock == "realtime":
         raise CliError("--clock realtime: expected --transport zenoh (the in-process runner is lockstep), got inproc")
     if args.transport == "zenoh" and args.insecure:
@@ -118,10 +212,9 @@ def run(args: argparse.Namespace) -> int:
         bad = [r.detail for r in rows if r.name == "governor feasible" and not r.holds]
         raise CliError(f"{exp.source}: governor: {bad[0]}")
     modes = ["adaptive", "baseline"] if args.compare else (["baseline"] if args.no_adapt else ["adaptive"])
-    work = out.with_name(out.name + ".partial")
-    if work.exists():
-        shutil.rmtree(work)
-    work.mkdir(parents=True)
+    folder = _OutDir(out)
+    folder.create()
+    work = folder.work
     try:
         results = {}
         for mode in modes:
@@ -134,16 +227,13 @@ def run(args: argparse.Namespace) -> int:
         else:
             r = results[modes[0]]
             report.write_outputs(work, exp, r.traj, r.metrics)
-    except BaseException:
-        failed = out.with_name(out.name + ".failed")
-        if failed.exists():
-            shutil.rmtree(failed)
-        work.rename(failed)
+    except BaseException as exc:
+        failed = folder.fail()
         print(f"cmda: no result written; logs are in {failed}", file=sys.stderr)
+        if isinstance(exc, OSError):
+            raise CliError(f"writing the outputs: {exc}", ExitCode.FAILED) from None
         raise
-    if out.exists():
-        out.rmdir()
-    work.rename(out)
+    folder.commit()
     _summary(results, out)
     return 0
 
