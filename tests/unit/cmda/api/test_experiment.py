@@ -70,6 +70,8 @@ def test_overrides_return_new_validated_experiments():
     (lambda d: d.__setitem__("colour", "red"), "colour"),
     (lambda d: d["adaptation"].__setitem__("Gamma", 2.5), "adaptation.Gamma"),
     (lambda d: d.pop("dt"), "dt"),
+    (lambda d: d.__setitem__("dt", float("nan")), "dt"),
+    (lambda d: d["agents"][0].__setitem__("x0", [True, 1.0]), "agents[0].x0[0]"),
 ])
 def test_invalid_dict_raises_the_same_error_as_yaml(tmp_path: Path, change, path: str):
     d = _data()
