@@ -57,7 +57,11 @@ def adaptive_component(p: AgentParams, s: AgentState) -> tuple[np.ndarray, np.nd
 
 
 def step(p: AgentParams, s: AgentState, u_m: np.ndarray, apply_adaptive: bool = True) -> tuple[AgentState, StepOutput]:
-    """Apply ``u = sat_U(u^m + u^a)``, integrate the true plant, update ``K``."""
+    """Apply ``u = sat_U(u^m + u^a)``, integrate the true plant, update ``K``.
+
+    The innovation is ``g(x_t, u^m_eff)^+ (x_{t+1} - F(x_t, u^m_eff))`` with ``u^m_eff = u - K_t phi(x_t)``
+    (agent/adaptive.py): exactly zero at ``K = -W`` for any ``F``, saturated or not, applied or not.
+    """
     t = s.step * p.dt
     phi, u_a = adaptive_component(p, s)
     u_raw = u_m + (u_a if apply_adaptive else 0.0)
@@ -66,8 +70,15 @@ def step(p: AgentParams, s: AgentState, u_m: np.ndarray, apply_adaptive: bool = 
     x_next = plant_step(p.model, p.features, p.W, s.x, u, t)
     K_next = s.K
     if p.adapt:
-        g = p.model.input_jacobian(s.x, u)
-        u_tilde = adaptive.innovation(s.K @ phi, g, x_next, p.model.step(s.x, u))
+        u_a_t = s.K @ phi  # K_t phi(x_t), also when it was not applied (fallback zero)
+        if p.model.B_full_column_rank:
+            # g = B constant, B^+ B = I: g^+ (x+ - F(x, u - u^a)) = u^a + B^+ (x+ - F(x, u)), the previous
+            # release's expression (kept for bit identity)
+            u_tilde = adaptive.innovation_affine(u_a_t, p.model.B, x_next, p.model.step(s.x, u))
+        else:
+            u_m_eff = u - u_a_t  # the nominal part actually applied (saturation, fallback)
+            u_tilde = adaptive.innovation(p.model.input_jacobian(s.x, u_m_eff), x_next,
+                                          p.model.step(s.x, u_m_eff))
         K_next = adaptive.weight_update(s.K, phi, u_tilde, p.Gamma, p.epsilon)
     out = StepOutput(phi, u_a, np.asarray(u_m, float), u, saturated, x_next, K_next)
     return AgentState(s.step + 1, x_next, K_next), out

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import importlib
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any, Callable
 
 import casadi as ca
@@ -48,10 +49,18 @@ class Model:
     A: np.ndarray | None = None
     B: np.ndarray | None = None
     _np: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = field(default=None, repr=False, compare=False)
+    # sampled ODE models: the ODE and the RK4 substeps, so that bounds can use a finer integration (cmda check)
+    ode: Callable[[Any, Any], Any] | None = field(default=None, repr=False, compare=False)
+    substeps: int | None = None
 
     @property
     def linear(self) -> bool:
         return self.A is not None
+
+    @cached_property
+    def B_full_column_rank(self) -> bool:
+        """Linear with ``B^+ B = I`` (the adaptive law's affine form needs it); ``False`` for nonlinear models."""
+        return self.B is not None and int(np.linalg.matrix_rank(self.B)) == self.m
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Nominal next state ``F(x, u)`` as a float64 vector."""
@@ -151,7 +160,14 @@ def sampled_model(kind: str, ode_or_map: Callable[[Any, Any], Any], d: int, m: i
         raise ModelError(f"model output: expected {d}x1, got {xn.shape[0]}x{xn.shape[1]}")
     F = ca.Function("F", [x, u], [xn], ["x", "u"], ["x_next"])
     dFdu = ca.Function("dFdu", [x, u], [ca.jacobian(xn, u)])
-    return Model(kind, d, m, dt, F, dFdu)
+    return Model(kind, d, m, dt, F, dFdu, ode=ode_or_map if substeps else None, substeps=substeps)
+
+
+def refined(model: Model, substeps: int) -> Model:
+    """The same ODE model integrated with ``substeps`` RK4 substeps (sampled ODE models only)."""
+    if model.ode is None:
+        raise ModelError(f"model {model.kind!r}: expected a sampled ODE model (substeps given), got a discrete map")
+    return sampled_model(model.kind, model.ode, model.d, model.m, model.dt, substeps=substeps)
 
 
 def cstr_model(dt: float, substeps: int = 4, theta: tuple[float, ...] = CSTR_THETA) -> Model:

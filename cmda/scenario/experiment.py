@@ -32,6 +32,7 @@ class MpcSettings:
     beta: float
     max_iter: int
     solver: str = "ipopt"
+    terminal: str = "equilibrium"  # equilibrium: beta ||x_N - x_e||^2_Qf (paper) | reference: about x^r_{t+N}
 
 
 @dataclass(frozen=True, eq=False)

@@ -61,8 +61,8 @@ def make_mpc(model: Any, ref: Any, U: Any, *, N: int, Q: np.ndarray, R: np.ndarr
              condensed: CondensedQP | None = None, cache: str | None = None) -> TrackingMPC:
     """One agent's tracking MPC. ``condensed``: the design's shared QP (linear solvers; built here if None).
 
-    ``terminal`` defaults to ``reference`` here (the runtime's terminal cost so far, docs/reproduction.md)
-    until the scenario chooses it (``mpc.terminal``, issue #9)."""
+    ``terminal``: the runtime passes the scenario's ``mpc.terminal`` (default ``equilibrium``, the paper's);
+    the default here is ``reference`` (the terminal cost before issue #9)."""
     if solver in LINEAR_SOLVERS:
         if model.A is None:
             raise ValueError(f"mpc.solver {solver!r} needs a linear model")

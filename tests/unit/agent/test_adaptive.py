@@ -2,7 +2,8 @@
 
 The plant used for the properties is linear, ``x+ = F(x, u) + B W phi`` with ``B`` of full
 column rank, so that the innovation ``B^+ (x+ - F(x, u))`` plus ``u^a = K phi`` is exactly
-``u~ = (K + W) phi`` and the appendix's analysis applies verbatim.
+``u~ = (K + W) phi`` and the appendix's analysis applies verbatim (the non-affine case:
+test_adaptive_nonaffine.py).
 """
 
 from __future__ import annotations
@@ -56,7 +57,7 @@ def problem(draw):
 def one_step(K, W, phi, Gamma, eps, B, x_pred):
     """The agent's update with a measured next state that carries exactly ``B W phi``."""
     x_next = x_pred + B @ (W @ phi)
-    u_tilde = adaptive.innovation(K @ phi, B, x_next, x_pred)
+    u_tilde = adaptive.innovation_affine(K @ phi, B, x_next, x_pred)
     return adaptive.weight_update(K, phi, u_tilde, Gamma, eps), u_tilde
 
 
@@ -164,7 +165,8 @@ def test_K_is_held_when_g_is_zero():
     K = np.array([[1.0, -2.0, 3.0]])
     phi = np.array([0.5, 1.0, -1.0])
     g = np.zeros((2, 1))
-    u_tilde = adaptive.innovation(K @ phi, g, np.array([5.0, 6.0]), np.array([1.0, 1.0]))
+    assert adaptive.innovation_affine(K @ phi, g, np.array([5.0, 6.0]), np.array([1.0, 1.0])) is None
+    u_tilde = adaptive.innovation(g, np.array([5.0, 6.0]), np.array([1.0, 1.0]))
     assert u_tilde is None
     K1 = adaptive.weight_update(K, phi, u_tilde, np.array([[1.5]]), 0.1)
     np.testing.assert_array_equal(K1, K)
@@ -174,7 +176,7 @@ def test_nonzero_g_does_update():
     K = np.zeros((1, 2))
     phi = np.array([1.0, 2.0])
     g = np.array([[0.0], [0.5]])
-    u_tilde = adaptive.innovation(K @ phi, g, np.array([0.0, 1.0]), np.zeros(2))
+    u_tilde = adaptive.innovation(g, np.array([0.0, 1.0]), np.zeros(2))
     np.testing.assert_allclose(u_tilde, [2.0])
     K1 = adaptive.weight_update(K, phi, u_tilde, np.array([[1.5]]), 0.1)
     # K1 = K - Gamma u~ phi' / (eps + ||phi||^2) = -1.5 * 2 * [1, 2] / 5.1

@@ -270,3 +270,27 @@ def test_shift_and_targets(wr):
     np.testing.assert_array_equal(xe[:-1], xr[:-1])
     np.testing.assert_array_equal(xe[-1], ref.x_e)
     np.testing.assert_array_equal(ur, ref.u[:5])
+
+
+def test_scenario_terminal_option_reaches_the_mpc():
+    """``mpc.terminal`` of the scenario file (default: the paper's equilibrium) is the MPC's terminal target."""
+    from pathlib import Path
+
+    from cmda.scenario.load import parse_experiment, read_scenario_data
+    from coordinator.controller import AgentController
+    from coordinator.design import design_agent, nominal
+
+    data, src = read_scenario_data(Path(__file__).resolve().parents[3] / "scenarios" / "wingrock.yaml")
+    data["mpc"].pop("terminal", None)
+    seen = {}
+    for terminal in (None, "equilibrium", "reference"):
+        if terminal is not None:
+            data["mpc"]["terminal"] = terminal
+        exp = parse_experiment(data, src)
+        spec = exp.agents[0]
+        joined = AgentController(design_agent(exp, nominal(spec))).join(spec.x0)
+        seen[terminal] = joined.mpc.terminal
+    assert seen == {None: "equilibrium", "equilibrium": "equilibrium", "reference": "reference"}
+    data["mpc"]["terminal"] = "origin"
+    with pytest.raises(Exception, match="terminal"):
+        parse_experiment(data, src)
