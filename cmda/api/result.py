@@ -33,7 +33,7 @@ class AgentMetrics:
     """One agent's entry of ``metrics.json`` (``extra``: every other key, as in the file)."""
 
     final_error: float
-    tail_rms: float
+    tail_rms: float | None  # None: the run is shorter than the tail window (metrics.json tail_window)
     tracking_iae: float
     cost: float
     max_state_violation: float

@@ -238,10 +238,14 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _g(v: float | None) -> str:
+    return "n/a (run shorter than the tail window)" if v is None else f"{v:.4g}"
+
+
 def _summary(results: dict[str, Any], out: Path) -> None:
     for mode, r in results.items():
         for aid, m in r.metrics["agents"].items():
-            print(f"{mode:9s} {aid}: final_error={m['final_error']:.4g} tail_rms={m['tail_rms']:.4g} "
+            print(f"{mode:9s} {aid}: final_error={m['final_error']:.4g} tail_rms={_g(m['tail_rms'])} "
                   f"cost={m['cost']:.4g} weight_error={m['weight_error']:.4g} "
                   f"max_state_violation={m['max_state_violation']:.3g} saturated_steps={m['saturated_steps']}")
         for aid, links in r.metrics.get("links", {}).items():

@@ -12,6 +12,44 @@ from cmda.records import atomic_write_bytes, load_record, percentiles
 from cmda.scenario.experiment import Experiment
 
 LYAPUNOV_TOL = 1e-9
+SETTLE_FRACTION = 0.02  # settling: ||x_t - x_e|| stays within 2 % of ||x_0 - x_e|| from then on
+MIN_TAIL_STEPS = 20
+TAIL_RULE = "x_t for N_gov + 2 N_mpc <= t <= T (reference at x_e, then one more MPC horizon to settle)"
+DEFINITIONS = {
+    "final_error": "||x_T - x_e||",
+    "tail_rms": "sqrt(mean ||x_t - x_e||^2) over the tail window; null when the run is shorter than the window",
+    "tail_max": "max ||x_t - x_e|| over the tail window",
+    "tracking_iae": "dt sum_{t<T} ||x_t - x^r_t||",
+    "cost": "sum_{t<T} ||x_t - x^r_t||^2_Q + ||u_t - u^r_t||^2_R",
+    "settling_step": f"first t with ||x_s - x_e|| <= {SETTLE_FRACTION:g} ||x_0 - x_e|| for every s >= t (null: never)",
+}
+
+
+def tail_window(gov_horizon: int, mpc_horizon: int, T: int) -> dict[str, Any]:
+    """The window of the tail metrics, the same for every mode: ``N_gov + 2 N_mpc <= t <= T``.
+
+    The reference ``x^r`` reaches ``x_e`` at ``N_gov`` (the governor's terminal constraint); from
+    ``N_gov + N_mpc`` on the MPC's whole horizon sits at ``x_e``, and one more MPC horizon lets the
+    transient the terminal cost caused before ``N_gov`` decay (the CSTR variant with the equilibrium
+    terminal still decays until about ``N_gov + 2 N_mpc = 320``: RMS 1.35e-3 on [280, 300] against
+    4e-5 after). A run too short for the rule (fewer than ``MIN_TAIL_STEPS`` states in the window) is
+    ``valid: false`` and its tail metrics are ``None``: no number rather than one that still holds
+    the transient.
+    """
+    start = int(gov_horizon + 2 * mpc_horizon)
+    n = max(0, T + 1 - start)
+    return {"start_step": start, "end_step": int(T), "steps": int(n), "rule": TAIL_RULE,
+            "valid": bool(n >= MIN_TAIL_STEPS)}
+
+
+def settling_step(err: np.ndarray, fraction: float = SETTLE_FRACTION) -> int | None:
+    """First ``t`` with ``err_s <= fraction err_0`` for every ``s >= t`` (``None``: never within the run)."""
+    band = fraction * float(err[0])
+    outside = np.nonzero(err > band)[0]
+    if outside.size == 0:
+        return 0
+    t = int(outside[-1]) + 1
+    return t if t < err.size else None
 
 
 def load_nodes(nodes_dir: Path, exp: Experiment) -> tuple[dict[str, np.ndarray], dict[str, Any], dict[str, tuple]]:
@@ -57,7 +95,8 @@ def agent_metrics(exp: Experiment, aid: str, traj: dict[str, np.ndarray], counte
     T = u.shape[0]
     dt = exp.dt
     err_e = np.linalg.norm(x - a.x_e, axis=1)
-    tail = err_e[T - max(1, T // 4) + 1:] if T >= 4 else err_e
+    win = tail_window(a.governor.horizon, a.mpc.horizon, T)
+    tail = err_e[win["start_step"]:] if win["valid"] else None
     ex = x[:T] - xr[:T]
     eu = u - ur
     cost = float(np.einsum("ti,ij,tj->", ex, Q, ex) + np.einsum("ti,ij,tj->", eu, R, eu))
@@ -65,7 +104,10 @@ def agent_metrics(exp: Experiment, aid: str, traj: dict[str, np.ndarray], counte
     K_T = traj[f"{aid}/K"][-1]
     return {
         "final_error": float(err_e[-1]),
-        "tail_rms": float(np.sqrt(np.mean(tail ** 2))),
+        "tail_rms": float(np.sqrt(np.mean(tail ** 2))) if tail is not None else None,
+        "tail_max": float(np.max(tail)) if tail is not None else None,
+        "tail_window": win,
+        "settling_step": settling_step(err_e),
         "tracking_iae": float(np.sum(np.linalg.norm(ex, axis=1)) * dt),
         "cost": cost,
         "max_state_violation": float(max(a.X.distance_outside(v) for v in x)),
@@ -91,6 +133,7 @@ def build_metrics(exp: Experiment, mode: str, transport: str, clock: str, traj: 
     met: dict[str, Any] = {
         "scenario": exp.name, "mode": mode, "transport": transport, "clock": clock, "steps": steps, "dt": exp.dt,
         "seed": exp.seed,
+        "definitions": DEFINITIONS,
         "agents": {aid: agent_metrics(exp, aid, traj, agents[aid][1]) for aid in agents},
         "solve_ms": c_meta.get("solve_ms"), "step_ms": c_meta.get("step_ms"),
         "coordinator": {"decode_errors": c_meta.get("decode_errors", 0), "rejected": c_meta.get("rejected", {}),

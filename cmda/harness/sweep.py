@@ -192,7 +192,8 @@ def run_metrics(data: dict[str, Any], *, adapt: bool = True, steps: int | None =
         "cost": float(sum(m["cost"] for m in per.values())),
         "state_cost": float(sum(state_cost.values())),
         "tracking_iae": float(sum(m["tracking_iae"] for m in per.values())),
-        "tail_rms": float(max(m["tail_rms"] for m in per.values())),
+        "tail_rms": (float("nan") if any(m["tail_rms"] is None for m in per.values())  # shorter than the tail window
+                     else float(max(m["tail_rms"] for m in per.values()))),
         "final_error": float(max(m["final_error"] for m in per.values())),
         "final_error_ratio": float(max(ratios.values())),
         "max_state_violation": float(max(m["max_state_violation"] for m in per.values())),

@@ -1,9 +1,10 @@
 """Both paper examples, closed loop with the real solvers (in-process, deterministic).
 
-The claims under test (docs/reproduction.md): adaptation beats the tube MPC without
+Claims under test (docs/reproduction.md, issue #9): adaptation beats the tube MPC without
 adaptation on ``tail_rms`` for every agent, the constraints hold at every step, ``V_a`` never
-increases. For the CSTR as the paper states it (``W = 2``, which violates Lemma 2) the claim
-does not reproduce: that test is a strict xfail, so it fails the day it starts to hold.
+increases. Tail metrics are over ``N_gov + 2 N_mpc <= t <= T`` (cmda/harness/report.py). Every
+comparison has a margin: with ``r`` the measured adaptive/baseline ratio the test asserts
+``< sqrt(r)`` (rounded up), so it fails only when the ratio moves by a factor ``1/sqrt(r)``.
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ def _check_constraints(exp, traj):
         assert np.all(u >= a.U.lo - 1e-9) and np.all(u <= a.U.hi + 1e-9), f"{a.id}: u left U"
         assert np.all(x >= a.X.lo - 1e-9) and np.all(x <= a.X.hi + 1e-9), f"{a.id}: x left X"
         V = traj[f"{a.id}/V_a"]
-        assert np.all(np.diff(V) <= 1e-9 * max(1.0, V[0])), f"{a.id}: V_a increased"
+        assert np.all(np.diff(V) <= 1e-12 * max(1.0, V[0])), f"{a.id}: V_a increased"
 
 
 @pytest.mark.timeout(300)
@@ -54,14 +55,16 @@ def test_wingrock_compare_cli(tmp_path):
     bl = json.loads((out / "baseline/metrics.json").read_text())
     assert ad["mode"] == "adaptive" and bl["mode"] == "baseline"
     for aid in ("a1", "a2"):
-        assert ad["agents"][aid]["tail_rms"] < bl["agents"][aid]["tail_rms"], aid
-        assert ad["agents"][aid]["cost"] < bl["agents"][aid]["cost"], aid
+        a, b = ad["agents"][aid], bl["agents"][aid]
+        assert a["tail_window"]["start_step"] == 140 and a["tail_window"]["valid"]
+        assert a["tail_rms"] < 0.54 * b["tail_rms"], aid   # measured 0.29 (a1), 0.17 (a2)
+        assert a["cost"] < 0.92 * b["cost"], aid           # measured 0.83 (a1), 0.65 (a2)
         for m in (ad, bl):
             assert m["agents"][aid]["max_state_violation"] == 0.0
             assert m["agents"][aid]["max_input_violation"] == 0.0
             assert m["agents"][aid]["lyapunov_monotone"] is True
-    # the baseline's oscillation is larger for the agent with the larger weights (paper, Fig. 2)
-    assert bl["agents"]["a2"]["tail_rms"] > bl["agents"]["a1"]["tail_rms"]
+    # the baseline's oscillation is larger for the agent with the larger weights (paper, Fig. 2): measured 7.9x
+    assert bl["agents"]["a2"]["tail_rms"] > 2.8 * bl["agents"]["a1"]["tail_rms"]
     for f in ("a1_states.png", "a1_controls.png", "a1_weights.png", "a2_states.png"):
         assert (out / "figures" / f).stat().st_size > 10_000
     z = np.load(out / "adaptive/trajectories.npz")
@@ -71,23 +74,41 @@ def test_wingrock_compare_cli(tmp_path):
     _check_constraints(exp, {k: z[k] for k in z.files})
 
 
-@pytest.mark.timeout(600)
+def _ignition_time(exp, traj) -> float | None:
+    """First time ``z`` crosses the midpoint between its initial and its equilibrium value."""
+    a = exp.agents[0]
+    z = traj[f"{a.id}/x"][:, 1]
+    above = np.nonzero(z >= 0.5 * (a.x0[1] + a.x_e[1]))[0]
+    return float(above[0] * exp.dt) if above.size else None
+
+
+@pytest.mark.timeout(900)
 def test_cstr_variant_adaptation_beats_baseline(tmp_path):
+    """W = 0.01: every assumption holds (cmda check). 400 steps: the tail window is [320, 400]."""
     exp = load_experiment(ROOT / "scenarios/cstr_assumptions.yaml")
-    ad_traj, ad = _run(exp, tmp_path, True, steps=300)
-    bl_traj, bl = _run(exp, tmp_path, False, steps=300)
+    ad_traj, ad = _run(exp, tmp_path, True)
+    bl_traj, bl = _run(exp, tmp_path, False)
     a, b = ad["agents"]["reactor"], bl["agents"]["reactor"]
-    assert a["tail_rms"] < b["tail_rms"]
-    assert a["weight_error"] < 0.1 * b["weight_error"]  # sin t is persistently exciting: K -> -W
+    assert a["tail_window"]["valid"] and a["tail_window"]["start_step"] == 320
+    assert a["weight_error"] < 1e-9  # sin t is persistently exciting and the law is exact: K -> -W
+    assert a["tail_rms"] < 0.40 * b["tail_rms"]  # measured 0.13-0.16 (x0 +-2 %, both terminals, two solvers)
     _check_constraints(exp, ad_traj)
     _check_constraints(exp, bl_traj)
 
 
-@pytest.mark.timeout(600)
-@pytest.mark.xfail(strict=True, reason="paper's CSTR (W = 2) violates Lemma 2: with u + u^a in U the adaptive "
-                                       "loop cannot cool little enough to ignite (docs/reproduction.md)")
-def test_cstr_paper_adaptation_beats_baseline(tmp_path):
+@pytest.mark.timeout(900)
+def test_cstr_paper_setting_ignites_learns_W_and_beats_baseline_after_settling(tmp_path):
+    """W = 2 (violates (e) and Lemma 2). Measured, 400 steps: ignition at 100 s, K = -2 from step 11, tail over
+    [320, 400] adaptive/baseline 0.39 (shipped NMPC) to 0.47 (best of three IPOPT starts). Not asserted: the
+    comparison over longer windows, which depends on the local optimum the NMPC takes at ignition
+    (docs/reproduction.md)."""
     exp = load_experiment(ROOT / "scenarios/cstr.yaml")
-    _, ad = _run(exp, tmp_path, True, steps=300)
-    _, bl = _run(exp, tmp_path, False, steps=300)
-    assert ad["agents"]["reactor"]["tail_rms"] < bl["agents"]["reactor"]["tail_rms"]
+    ad_traj, ad = _run(exp, tmp_path, True)
+    bl_traj, bl = _run(exp, tmp_path, False)
+    a, b = ad["agents"]["reactor"], bl["agents"]["reactor"]
+    t_ign = _ignition_time(exp, ad_traj)
+    assert t_ign is not None and t_ign <= 150.0, t_ign
+    assert a["weight_error"] < 1e-9
+    assert a["tail_rms"] < 0.69 * b["tail_rms"]
+    _check_constraints(exp, ad_traj)
+    _check_constraints(exp, bl_traj)
