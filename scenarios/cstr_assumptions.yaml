@@ -19,7 +19,7 @@ tightening:
   mode: given              # X_r = X, U_r = [0.02, 2]
   x: {lo: [0.0, 0.0], hi: [2.0, 2.0]}
   u: {lo: [0.02], hi: [1.98]}   # U_r inside U' = [0.02, 1.98]
-mpc: {horizon: 40, Q: 0.5, R: 0.5, Qf: 100000.0, beta: 1.0}
+mpc: {horizon: 40, Q: 0.5, R: 0.5, Qf: 100000.0, beta: 1.0, terminal: equilibrium}   # paper: beta ||x_N - x_e||^2_Qf
 adaptation: {Gamma: 1.5, epsilon: 0.1}
 agents:
   - id: reactor

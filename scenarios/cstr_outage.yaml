@@ -20,7 +20,7 @@ tightening:
   mode: given              # X_r = X, U_r = [0.02, 2]
   x: {lo: [0.0, 0.0], hi: [2.0, 2.0]}
   u: {lo: [0.02], hi: [2.0]}
-mpc: {horizon: 40, Q: 0.5, R: 0.5, Qf: 100000.0, beta: 1.0}
+mpc: {horizon: 40, Q: 0.5, R: 0.5, Qf: 100000.0, beta: 1.0, terminal: equilibrium}   # paper: beta ||x_N - x_e||^2_Qf
 adaptation: {Gamma: 1.5, epsilon: 0.1}
 runtime:
   fallback: hold           # after the buffered plan runs out

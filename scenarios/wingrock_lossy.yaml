@@ -14,14 +14,14 @@ features:
   threshold: auto
   threshold_fraction: 0.1
   input_scale: 0.017453292519943295
-  output_scale: 57.29577951308232
+  disturbance_scale: 57.29577951308232    # as wingrock.yaml: the paper's phi and epsilon
 constraints:
   x: {lo: [-30.0, -15.0], hi: [30.0, 15.0]}
   u: {lo: [-60.0], hi: [60.0]}
 equilibrium: {x: [0.0, 0.0], u: [0.0]}
 governor: {horizon: 100, Q: 1.0, R: 0.1}
 tightening: {mode: none}
-mpc: {horizon: 20, Q: 1.0, R: 0.1, Qf: lqr, beta: 1.0}
+mpc: {horizon: 20, Q: 1.0, R: 0.1, Qf: lqr, beta: 1.0, terminal: equilibrium}
 adaptation: {Gamma: 1.5, epsilon: 1.0}
 runtime:
   deadline: 0.5            # a command must arrive within dt/2 of the tick

@@ -14,11 +14,14 @@ features:
   kind: wingrock
   threshold: auto          # 0.1 * max_{x in X} ||beta(x)||_inf
   threshold_fraction: 0.1
-  # States are in degrees (x0, X of the paper); the feature basis and W act on radians and
-  # the disturbance W phi is returned in deg/s^2. Decided by experiment (docs/reproduction.md):
-  # with beta evaluated in degrees the disturbance exceeds U and both controllers diverge.
-  input_scale: 0.017453292519943295   # pi/180: degrees -> radians
-  output_scale: 57.29577951308232     # 180/pi: rad/s^2 -> deg/s^2
+  # States and input are in degrees (x0, X, U of the paper); the feature basis and W are the
+  # paper's, on radians: phi = sat(beta(x in rad)), W phi in rad/s^2 (with beta in degrees the
+  # disturbance exceeds U and both controllers diverge, docs/reproduction.md). The unit conversion
+  # sits on the disturbance, not on phi: the plant sees (180/pi) W phi in deg/s^2, so the adaptive
+  # law runs on the paper's phi with the paper's epsilon (scaling phi instead would turn eps = 1
+  # into eps = (pi/180)^2 = 3.05e-4 in the paper's units). K learns -(180/pi) W.
+  input_scale: 0.017453292519943295       # pi/180: degrees -> radians
+  disturbance_scale: 57.29577951308232    # 180/pi: rad/s^2 -> deg/s^2, applied to W (and to w_bound)
 constraints:
   x: {lo: [-30.0, -15.0], hi: [30.0, 15.0]}
   u: {lo: [-60.0], hi: [60.0]}
@@ -27,7 +30,7 @@ governor: {horizon: 100, Q: 1.0, R: 0.1}
 # Automatic tightening: LQR ancillary gain, support functions of the RPI set of the
 # Remark-1 disturbance ball (coordinator/tightening.py).
 tightening: {mode: auto, alpha: 0.001}
-mpc: {horizon: 20, Q: 1.0, R: 0.1, Qf: lqr, beta: 1.0}
+mpc: {horizon: 20, Q: 1.0, R: 0.1, Qf: lqr, beta: 1.0, terminal: equilibrium}   # paper: beta ||x_N - x_e||^2_Qf
 adaptation: {Gamma: 1.5, epsilon: 1.0}
 agents:
   - id: a1

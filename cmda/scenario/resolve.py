@@ -225,7 +225,8 @@ def resolve(cfg: ScenarioCfg, source: str, links: Any = None) -> Experiment:
         X = as_box(cons.x, model.d, f"{cpath}.x", source)
         U = as_box(cons.u, model.m, f"{cpath}.u", source)
         fpath = f"{p}.features" if a.features is not None else "features"
-        feats = _build_features(a.features or cfg.features, model.d, X, fpath, source)
+        fcfg = a.features or cfg.features
+        feats = _build_features(fcfg, model.d, X, fpath, source)
         eq = a.equilibrium or cfg.equilibrium
         epath = f"{p}.equilibrium" if a.equilibrium is not None else "equilibrium"
         x_e = as_vector(eq.x, model.d, f"{epath}.x", source)
@@ -235,7 +236,10 @@ def resolve(cfg: ScenarioCfg, source: str, links: Any = None) -> Experiment:
             raise ScenarioError(source, f"{p}.x0", f"expected a state inside constraints.x, got {x0.tolist()}")
         if not X.contains(x_e) or not U.contains(u_e):
             raise ScenarioError(source, epath, "expected an equilibrium inside the constraint sets, got one outside")
-        W = as_matrix(a.W, model.m, feats.q, f"{p}.W", source, square_shortcuts=False)
+        # units: the plant's disturbance is disturbance_scale * W phi, W as stated (e.g. the paper's); phi and
+        # epsilon are untouched, so the adaptive law is the paper's and K learns -disturbance_scale * W
+        scale = float(fcfg.disturbance_scale)
+        W = scale * as_matrix(a.W, model.m, feats.q, f"{p}.W", source, square_shortcuts=False)
         g = as_matrix(G, model.m, model.m, "adaptation.Gamma", source)
         check_psd(g, "adaptation.Gamma", source, strict=True)
         lam = float(np.max(np.linalg.eigvalsh(g)))
@@ -270,8 +274,9 @@ def resolve(cfg: ScenarioCfg, source: str, links: Any = None) -> Experiment:
         max_h = cfg.governor.max_horizon or min(10 * cfg.governor.horizon, MAX_GOVERNOR_HORIZON)
         gov = GovernorSettings(cfg.governor.horizon, Q_gov, R_gov, max(max_h, cfg.governor.horizon))
         agent_links = links.resolve(a.id) if links is not None else None
-        agents.append(AgentSpec(a.id, i, _frozen(x0), _frozen(W), float(a.w_bound), model, feats, _frozen_box(X),
-                                _frozen_box(U), _frozen(x_e), _frozen(u_e), mpc, gov, tightening, agent_links))
+        agents.append(AgentSpec(a.id, i, _frozen(x0), _frozen(W), scale * float(a.w_bound), model, feats,
+                                _frozen_box(X), _frozen_box(U), _frozen(x_e), _frozen(u_e), mpc, gov, tightening,
+                                agent_links))
     name = cfg.name or Path(source).stem
     assert Gamma is not None  # at least one agent (schema min_length=1)
     rt = cfg.runtime

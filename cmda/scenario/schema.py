@@ -66,20 +66,29 @@ class PluginModelCfg(_Strict):
 ModelCfg = Annotated[Union[LinearModelCfg, CstrModelCfg, PluginModelCfg], Field(discriminator="kind")]
 
 
-class SinTFeaturesCfg(_Strict):
+class _FeaturesBase(_Strict):
+    disturbance_scale: float = Field(
+        1.0, gt=0, description="known unit factor of the matched disturbance: the plant sees disturbance_scale * W phi "
+                               "and the coordinator's bound is disturbance_scale * w_bound, while phi and epsilon keep "
+                               "the units in which W is stated (e.g. the paper's W on radian features, input in deg)")
+
+
+class SinTFeaturesCfg(_FeaturesBase):
     kind: Literal["sin_t"]
 
 
-class WingrockFeaturesCfg(_Strict):
+class WingrockFeaturesCfg(_FeaturesBase):
     kind: Literal["wingrock"]
     threshold: float | Literal["auto"] = "auto"
     threshold_fraction: float = Field(0.1, gt=0)
     input_scale: float = Field(1.0, gt=0,
                                description="state units -> feature units, e.g. pi/180 for degrees -> radians")
-    output_scale: float = Field(1.0, gt=0)
+    output_scale: float = Field(1.0, gt=0, description="multiplies phi: a feature scale, which also rescales epsilon's "
+                                                       "meaning (eps + ||phi||^2); for a unit conversion of the "
+                                                       "disturbance use disturbance_scale")
 
 
-class PluginFeaturesCfg(_Strict):
+class PluginFeaturesCfg(_FeaturesBase):
     kind: Literal["plugin"]
     function: str = Field(max_length=200)
     feature_dim: int = Field(ge=1, le=MAX_FEATURES)
