@@ -3,7 +3,10 @@
 From the nominal model, the feature basis, the constraint sets and the scenario's bound
 ``w_bound >= ||W||_F`` (the coordinator never reads ``W``) this computes
 
-* ``delta_phi >= ||phi(x, t)||`` and ``delta_g >= ||g(x)||`` over ``X`` (assumption (d)),
+* ``delta_phi >= ||phi(x, t)||`` over ``X`` (assumption (d)) and ``delta_g = ||B||`` for linear models;
+  for nonlinear ones ``delta_g`` (and so ``w'_max``) is ``nan`` here: the model bounds are computed
+  by ``cmda check`` (:mod:`coordinator.bounds`) on an integration accurate on all of ``X``, not on a
+  grid of a possibly inaccurate integrator (the CSTR's 4-substep RK4 gave ``delta_g ~ 3e213``),
 * ``u^a_max`` of Lemma 2 and ``U' = {u : lo + u^a_max <= u <= hi - u^a_max}``,
 * ``w'_max = delta_g sqrt(lmax/lmin) ||W||_F delta_phi`` (Remark 1),
 * the tightened sets ``X_r``, ``U_r`` (given, none, or automatic for linear models),
@@ -106,16 +109,11 @@ def feature_bound(features: Features, X: Box, t_max: float) -> float:
 
 
 def input_gain_bound(model: Model, X: Box, U: Box) -> float:
-    """``max ||g(x)||`` (``g = dF/du``) over grids of ``X`` and ``U``; exact ``||B||`` when linear."""
+    """Exact ``||B||_2`` for linear models; ``nan`` otherwise (computed over ``X x U`` by ``cmda check``,
+    :func:`coordinator.bounds.model_bounds`)."""
     if model.B is not None:
         return float(np.linalg.norm(model.B, 2))
-    best = 0.0
-    for x in sample_points(X, 900):
-        for u in _grid(U, 5):
-            g = model.input_jacobian(x, u)
-            if np.all(np.isfinite(g)):  # points where the model is singular (CSTR at z = 0) are skipped
-                best = max(best, float(np.linalg.norm(g, 2)))
-    return best
+    return float("nan")
 
 
 def design_agent(exp: Experiment, spec: AgentSpec | NominalAgent) -> AgentDesign:
@@ -126,7 +124,7 @@ def design_agent(exp: Experiment, spec: AgentSpec | NominalAgent) -> AgentDesign
     delta_g = input_gain_bound(a.model, a.X, a.U)
     lam = np.linalg.eigvalsh(exp.Gamma)
     ua_max = ua_bound(exp.Gamma, a.w_bound, delta_phi)
-    w_prime = delta_g * float(np.sqrt(lam[-1] / lam[0])) * a.w_bound * delta_phi
+    w_prime = delta_g * float(np.sqrt(lam[-1] / lam[0])) * a.w_bound * delta_phi  # nan for nonlinear models
     U_prime = Box(a.U.lo + ua_max, a.U.hi - ua_max)
     info: dict[str, Any] = {"mode": a.tightening.mode}
     if a.mpc.Qf is None:

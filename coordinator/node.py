@@ -356,7 +356,7 @@ class CoordinatorNode(NodeBase):
                            "solve_ms": percentiles(s.solve_ms), "step_ms": percentiles(s.step_ms),
                            "governor_ms": s.joined.ref.solve_ms if s.joined is not None else None,
                            "X_r": [d.X_r.lo.tolist(), d.X_r.hi.tolist()], "U_r": [d.U_r.lo.tolist(), d.U_r.hi.tolist()],
-                           "ua_max": d.ua_max, "w_prime": d.w_prime}
+                           "ua_max": d.ua_max, "w_prime": d.w_prime if np.isfinite(d.w_prime) else None}
         all_solve = [v for s in self.served.values() for v in s.solve_ms]
         all_step = [v for s in self.served.values() for v in s.step_ms]
         return {"agents": agents, "solve_ms": percentiles(all_solve), "step_ms": percentiles(all_step),

@@ -32,7 +32,7 @@ class RunError(RuntimeError):
 
 @dataclass(frozen=True)
 class CheckRow:
-    """One line of ``cmda check``: ``holds`` is True, False or None (informational)."""
+    """One line of ``cmda check``: ``holds`` is True, False or None (unknown: not computed or not finite)."""
 
     agent: str
     name: str

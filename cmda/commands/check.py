@@ -1,4 +1,8 @@
-"""``cmda check SCENARIO``: which of the paper's assumptions hold (exit 1 when not runnable)."""
+"""``cmda check SCENARIO``: which of the paper's assumptions hold (exit 1 when not runnable).
+
+Every row is computed: ``holds``, ``FAILS`` or ``unknown`` with the reason (cmda.harness.assumptions);
+the model bounds of an ODE model take about a minute of CPU.
+"""
 
 from __future__ import annotations
 
@@ -22,7 +26,8 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"{exp.source}: assumption report: {type(exc).__name__}: {exc}") from None
     print(f"scenario {exp.name} ({exp.source}):")
     print(assumptions.format_rows(rows))
-    ok = sum(1 for r in rows if r.holds)
+    ok = sum(1 for r in rows if r.holds is True)
+    unknown = sum(1 for r in rows if r.holds is None)
     runnable = assumptions.runnable(rows)
-    print(f"{ok} of {len(rows)} checks hold; {'runnable' if runnable else 'NOT runnable'}")
+    print(f"{ok} of {len(rows)} checks hold, {unknown} unknown; {'runnable' if runnable else 'NOT runnable'}")
     return ExitCode.OK if runnable else ExitCode.FAILED

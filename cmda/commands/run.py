@@ -204,7 +204,7 @@ def run(args: argparse.Namespace) -> int:
               "can reach the coordinator's port can command the agents and read every message", file=sys.stderr,
               flush=True)
     designs = design_all(exp)
-    rows = assumptions.report(exp, designs)
+    rows = assumptions.report(exp, designs, bounds=False)  # model bounds: `cmda check`
     if not args.quiet:
         print(f"cmda: scenario {exp.name} ({exp.source}): assumptions", file=sys.stderr)
         print(assumptions.format_rows(rows), file=sys.stderr)

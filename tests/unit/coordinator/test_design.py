@@ -87,14 +87,11 @@ def test_input_gain_bound_linear_is_spectral_norm_of_B():
     assert D.input_gain_bound(m, X, U) == pytest.approx(np.max(np.linalg.svd(B, compute_uv=False)), rel=1e-12)
 
 
-def test_input_gain_bound_cstr_dominates_sampled_jacobians():
-    m = M.cstr_model(0.5)
-    X, U = Box(np.array([0.0, 0.1]), np.array([2.0, 2.0])), Box(np.array([0.0]), np.array([2.0]))
-    bound = D.input_gain_bound(m, X, U)
-    rng = np.random.default_rng(0)
-    vals = [np.linalg.norm(m.input_jacobian(rng.uniform(X.lo, X.hi), rng.uniform(U.lo, U.hi)), 2) for _ in range(50)]
-    assert bound > 0
-    assert max(vals) <= bound * 1.05  # a grid maximum, so only approximately an upper bound
+def test_input_gain_bound_nonlinear_is_not_guessed_by_the_design():
+    """The design does not grid a possibly inaccurate integrator (the CSTR's 4-substep RK4 gave 3e213): nan here,
+    computed over X x U by coordinator.bounds.model_bounds (cmda check; tests/unit/coordinator/test_bounds.py)."""
+    X, U = Box(np.zeros(2), 2 * np.ones(2)), Box(np.zeros(1), 2 * np.ones(1))
+    assert np.isnan(D.input_gain_bound(M.cstr_model(0.5), X, U))
 
 
 # --------------------------------------------------------------------------- U', w', Qf
