@@ -21,6 +21,8 @@ COMMANDS: dict[str, CommandInfo] = {
     "check": CommandInfo("cmda.commands.check", "evaluate the paper's assumptions for a scenario"),
     "sweep": CommandInfo("cmda.commands.sweep",
                          "the intermittent-channel study: loss rate, burstiness and outages x fallback policy"),
+    "reproduce": CommandInfo("cmda.commands.reproduce",
+                             "rerun the paper's examples, write docs/reproduction.md's tables, check the claims"),
     "coordinator": CommandInfo("cmda.commands.coordinator", "run the coordinator node"),
     "agent": CommandInfo("cmda.commands.agent", "run one agent node"),
     "dashboard": CommandInfo("cmda.commands.dashboard", "attach the Rerun dashboard to a running deployment"),
