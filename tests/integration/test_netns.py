@@ -7,7 +7,8 @@ the run can only work over a real (non-loopback) network path. The node records 
 to the shared filesystem and must equal an in-process run (:func:`cmda.harness.inproc.run_inproc`)
 to 1e-9. ``cmda dashboard --connect tcp/10.213.X.1:7447`` runs on host B too, started by hand
 before the agents (which wait for it with ``--await-dashboard``): its run.rrd must hold every
-agent's data once per step, read back.
+agent's data once per step, read back. The ``mtls`` case does the same secured, following
+docs/security.md §6: ``cmda certs --hosts 10.213.X.1``, ``--tls`` on every node, ``tls/`` endpoints.
 
 Needs root (CAP_SYS_ADMIN and CAP_NET_ADMIN) and iproute2 (``ip``); skipped with the reason
 otherwise. Only the two namespaces and the veth pair this test creates are touched, and they
@@ -171,7 +172,10 @@ def _compare(name: str, got: dict[str, np.ndarray], want: dict[str, np.ndarray],
 
 @pytest.mark.integration
 @pytest.mark.timeout(180)
-def test_coordinator_and_agents_in_separate_network_namespaces(netns_pair: NetnsPair, tmp_path: Path) -> None:
+@pytest.mark.parametrize("secure", [False, True], ids=["tcp", "mtls"])
+def test_coordinator_and_agents_in_separate_network_namespaces(netns_pair: NetnsPair, tmp_path: Path,
+                                                               secure: bool) -> None:
+    """``mtls``: the recipe of docs/security.md §6 (``cmda certs --hosts <A>``, ``--tls`` on every node)."""
     from cmda.harness.inproc import run_inproc
     from cmda.scenario.load import load_experiment
 
@@ -180,8 +184,16 @@ def test_coordinator_and_agents_in_separate_network_namespaces(netns_pair: Netns
     records = tmp_path / "records"
     logs = tmp_path / "logs"
     logs.mkdir()
-    endpoint = f"tcp/{ns.addr_a}:{PORT}"
     cli = [sys.executable, "-m", "cmda.cli"]
+    sec: list[str] = []
+    endpoint = f"tcp/{ns.addr_a}:{PORT}"
+    if secure:
+        certs = tmp_path / "certs"
+        made = subprocess.run([*cli, "certs", str(certs), "--agents", "a1,a2", "--hosts", ns.addr_a],
+                              capture_output=True, text=True, timeout=60, cwd=ROOT)
+        assert made.returncode == 0 and ns.addr_a in made.stdout, made.stdout + made.stderr
+        sec = ["--tls", str(certs)]
+        endpoint = f"tls/{ns.addr_a}:{PORT}"
 
     # the two namespaces reach each other only through the veth pair
     ping = subprocess.run(["ip", "netns", "exec", ns.b, "ping", "-c", "1", "-W", "2", ns.addr_a],
@@ -194,17 +206,18 @@ def test_coordinator_and_agents_in_separate_network_namespaces(netns_pair: Netns
     dash: Node | None = None
     try:
         nodes.append(Node("coordinator", ns.exec_argv(ns.a, [
-            *cli, "coordinator", str(SCENARIO), "--run-id", run_id, "--listen", endpoint,
+            *cli, "coordinator", str(SCENARIO), "--run-id", run_id, "--listen", endpoint, *sec,
             "--record-dir", str(records), "--await-dashboard", "30"]), logs))
         dash = Node("dashboard", ns.exec_argv(ns.b, [
-            *cli, "dashboard", "--run-id", run_id, "--connect", endpoint, "--viewer", "save", "--out", str(rrd)]), logs)
+            *cli, "dashboard", "--run-id", run_id, "--connect", endpoint, *sec, "--viewer", "save", "--out",
+            str(rrd)]), logs)
         t_end = time.monotonic() + 90
         while "dashboard: ready" not in dash.log.read_text(errors="replace"):
             assert dash.proc.poll() is None and time.monotonic() < t_end, dash.describe()
             time.sleep(0.1)
         for aid in ("a1", "a2"):
             nodes.append(Node(f"agent-{aid}", ns.exec_argv(ns.b, [
-                *cli, "agent", str(SCENARIO), "--id", aid, "--run-id", run_id, "--connect", endpoint,
+                *cli, "agent", str(SCENARIO), "--id", aid, "--run-id", run_id, "--connect", endpoint, *sec,
                 "--record-dir", str(records), "--steps", str(STEPS), "--wait", "90", "--await-dashboard", "10"]),
                 logs))
         deadline = time.monotonic() + 150
@@ -224,6 +237,12 @@ def test_coordinator_and_agents_in_separate_network_namespaces(netns_pair: Netns
     veth = ns.counters(ns.a, ns.veth_a)
     assert veth["rx"] > 2 * STEPS * 100 and veth["tx"] > 2 * STEPS * 600, f"veth {ns.veth_a} counters {veth}"
 
+    if secure:
+        import json
+
+        meta = json.loads((records / "coordinator.json").read_text())
+        assert set(meta["sessions"]["bound"]) == {"agent-a1", "agent-a2", "observer-dashboard"}, meta["sessions"]
+        assert "mutual TLS on tls/" in nodes[0].log.read_text(errors="replace")
     for name in ("coordinator", "agent-a1", "agent-a2"):
         for ext in (".npz", ".json"):
             assert (records / f"{name}{ext}").is_file(), f"missing record {name}{ext}\n{report}"
