@@ -1,6 +1,6 @@
 """``cmda reproduce`` (issue #9): generated sections, claims, and the doc agrees with its JSON.
 
-The runs themselves: tests/integration/test_reproduce.py (the quick form on the wing-rock cases)
+The runs themselves: tests/integration/test_reproduce_quick.py (the quick form on the wing-rock cases)
 and tests/integration/test_examples.py (the CSTR claims, with margins).
 """
 
