@@ -351,7 +351,8 @@ class CoordinatorNode(NodeBase):
         for aid, s in self.served.items():
             d = s.ctrl.design
             agents[aid] = {"joined": s.joined is not None, "done": s.done, "lost": s.lost,
-                           "mpc_failures": s.mpc_failures, "observations_missed": s.observations_missed,
+                           "mpc_failures": s.mpc_failures, "solves": len(s.solve_ms),
+                           "observations_missed": s.observations_missed,
                            "acknowledged": dict(s.acked),
                            "solve_ms": percentiles(s.solve_ms), "step_ms": percentiles(s.step_ms),
                            "governor_ms": s.joined.ref.solve_ms if s.joined is not None else None,

@@ -25,8 +25,9 @@ class CliError(Exception):
 
 class ExitCode(IntEnum):
     OK = 0
-    FAILED = 1
+    FAILED = 1       # the run failed, or its verdict is "failed"
     USAGE = 2
+    DEGRADED = 3     # the verdict is "degraded" (exit 0 with --allow-degraded)
     INTERRUPTED = 130
 
 

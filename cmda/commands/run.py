@@ -6,6 +6,9 @@ written into ``DIR.partial`` and renamed to ``DIR`` only when everything succeed
 that fails leaves ``DIR.failed`` (logs only; ``DIR.failed.2``, ... if that exists). One run per
 folder: ``DIR.partial`` is created exclusively and locked for the whole run (a second run on the
 same ``--out`` refuses); nothing the run did not create is ever deleted (docs/reliability.md).
+
+Exit status: 0 only when the verdict (in ``metrics.json`` and on stdout, :mod:`cmda.harness.verdict`) is
+``ok``; 3 for ``degraded`` (0 with ``--allow-degraded``); 1 for ``failed`` or a run that did not complete.
 """
 
 from __future__ import annotations
@@ -42,6 +45,8 @@ def add_arguments(r: argparse.ArgumentParser) -> None:
     r.add_argument("--replay-links", metavar="RUN_DIR",
                    help="replay the realised link traces of an earlier run instead of drawing new fates")
     r.add_argument("--quiet", action="store_true", help="no progress bar, no assumption table")
+    r.add_argument("--allow-degraded", action="store_true",
+                   help="exit 0 when the verdict is 'degraded' (a valid run that did not go as designed)")
     r.add_argument("--insecure", action="store_true",
                    help="over Zenoh: plain TCP peers, no certificates, no access control (default: an ephemeral CA, "
                         "mutual TLS and the run's access-control list; docs/security.md)")
@@ -187,6 +192,7 @@ class _OutDir:
 def run(args: argparse.Namespace) -> int:
     from cmda.harness import assumptions, report
     from cmda.harness.figures import write_figures
+    from cmda.harness.verdict import summary_line, worst
     from coordinator.design import design_all
 
     positive_steps(args.steps)
@@ -235,7 +241,15 @@ def run(args: argparse.Namespace) -> int:
         raise
     folder.commit()
     _summary(results, out)
-    return 0
+    status = worst([r.metrics["verdict"]["status"] for r in results.values()])
+    for mode, r in results.items():
+        print(summary_line(r.metrics["verdict"], mode if args.compare else None))
+    if status == "ok" or (status == "degraded" and args.allow_degraded):
+        return ExitCode.OK
+    code = ExitCode.FAILED if status == "failed" else ExitCode.DEGRADED
+    print(f"cmda: the verdict is {status!r} (see {out / 'metrics.json' if not args.compare else out}); exit status "
+          f"{int(code)}", file=sys.stderr)
+    return code
 
 
 def _g(v: float | None) -> str:

@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from cmda.harness.verdict import judge
 from cmda.records import atomic_write_bytes, load_record, percentiles
 from cmda.scenario.experiment import Experiment
 
@@ -88,6 +89,15 @@ def merge(exp: Experiment, c_arr: dict[str, np.ndarray], agents: dict[str, tuple
     return out
 
 
+def _max_outside(box, vs: np.ndarray) -> float:
+    """Largest distance outside ``box`` over the rows of ``vs``; inf if a row is not finite."""
+    if vs.size == 0:
+        return 0.0
+    if not np.all(np.isfinite(vs)):
+        return float("inf")
+    return float(max(box.distance_outside(v) for v in vs))
+
+
 def agent_metrics(exp: Experiment, aid: str, traj: dict[str, np.ndarray], counters: dict[str, Any]) -> dict[str, Any]:
     a = exp.agent(aid)
     Q, R = a.mpc.Q, a.mpc.R
@@ -102,6 +112,7 @@ def agent_metrics(exp: Experiment, aid: str, traj: dict[str, np.ndarray], counte
     cost = float(np.einsum("ti,ij,tj->", ex, Q, ex) + np.einsum("ti,ij,tj->", eu, R, eu))
     V = traj[f"{aid}/V_a"]
     K_T = traj[f"{aid}/K"][-1]
+    finite = bool(np.all(np.isfinite(x)) and np.all(np.isfinite(u)))
     return {
         "final_error": float(err_e[-1]),
         "tail_rms": float(np.sqrt(np.mean(tail ** 2))) if tail is not None else None,
@@ -110,8 +121,8 @@ def agent_metrics(exp: Experiment, aid: str, traj: dict[str, np.ndarray], counte
         "settling_step": settling_step(err_e),
         "tracking_iae": float(np.sum(np.linalg.norm(ex, axis=1)) * dt),
         "cost": cost,
-        "max_state_violation": float(max(a.X.distance_outside(v) for v in x)),
-        "max_input_violation": float(max(a.U.distance_outside(v) for v in u)),
+        "max_state_violation": _max_outside(a.X, x),
+        "max_input_violation": _max_outside(a.U, u),
         "weight_error": float(np.linalg.norm(K_T + a.W)),
         "lyapunov_monotone": bool(np.all(np.diff(V) <= LYAPUNOV_TOL * max(1.0, float(V[0])))),
         "saturated_steps": int(np.sum(traj[f"{aid}/saturated"])),
@@ -123,6 +134,9 @@ def agent_metrics(exp: Experiment, aid: str, traj: dict[str, np.ndarray], counte
         "decode_errors": int(counters.get("decode_errors", 0)),
         "rejected": dict(counters.get("rejected", {})),  # dropped messages per reason (docs/security.md)
         "nonfinite_inputs": int(counters.get("nonfinite_inputs", 0)),
+        "steps": T,
+        "finite": finite,
+        "coordinator_lost": bool(counters.get("coordinator_lost", False)),
     }
 
 
@@ -138,12 +152,16 @@ def build_metrics(exp: Experiment, mode: str, transport: str, clock: str, traj: 
         "solve_ms": c_meta.get("solve_ms"), "step_ms": c_meta.get("step_ms"),
         "coordinator": {"decode_errors": c_meta.get("decode_errors", 0), "rejected": c_meta.get("rejected", {}),
                         "incarnation": c_meta.get("incarnation"), "sessions": c_meta.get("sessions"),
+                        "failed": c_meta.get("failed"),
                         "agents": c_meta.get("agents", {}), "events": c_meta.get("events", [])},
+        "missing_agents": sorted(a.id for a in exp.agents if a.id not in agents),
     }
     for aid in agents:
         ca = c_meta.get("agents", {}).get(aid, {})
         met["agents"][aid]["observations_missed"] = int(ca.get("observations_missed", 0))
         met["agents"][aid]["mpc_failures"] = int(ca.get("mpc_failures", 0))
+        met["agents"][aid]["solves"] = int(ca.get("solves", 0))
+        met["agents"][aid]["lost_by_coordinator"] = bool(ca.get("lost", False))
         met["agents"][aid]["acknowledged"] = ca.get("acknowledged", {})
     links = {}
     for aid, (_, meta) in agents.items():
@@ -155,6 +173,7 @@ def build_metrics(exp: Experiment, mode: str, transport: str, clock: str, traj: 
         met["links"] = links
     if extra:
         met.update(extra)
+    met["verdict"] = judge(exp, met)
     return met
 
 

@@ -39,7 +39,7 @@ def produce(scenario: str, steps: int) -> dict[str, np.ndarray]:
     try:
         out = tmp / "run"
         rc = main(["run", str(ROOT / scenario), "--compare", "--transport", "inproc", "--viewer", "none",
-                   "--quiet", "--steps", str(steps), "--out", str(out)])
+                   "--quiet", "--steps", str(steps), "--out", str(out), "--allow-degraded"])
         if rc != 0:
             raise RuntimeError(f"cmda run {scenario} exited {rc}")
         arrays: dict[str, np.ndarray] = {}
