@@ -46,7 +46,7 @@ UPDATE = os.environ.get("CMDA_UPDATE_SCREENSHOT") == "1"
 # SwiftShader (Chromium's GPU process) is the bottleneck: a smaller page and fewer points unless the
 # docs' screenshot is being made
 WIDTH, HEIGHT, STEPS = (1600, 1000, 300) if UPDATE else (1280, 800, 200)  # realtime: 10-15 s
-RENDER_DEADLINE_S = 80.0  # from navigation to a rendered dashboard
+RENDER_DEADLINE_S = 150.0  # from navigation to a rendered dashboard (80 s was not always enough in CI)
 
 
 def _chromium() -> str | None:
@@ -92,7 +92,7 @@ def _stats(png: bytes) -> tuple[int, float, int]:
 
 
 
-@pytest.mark.timeout(240)
+@pytest.mark.timeout(330)
 def test_web_viewer_shows_a_realtime_run_over_zenoh_in_headless_chromium(tmp_path: Path, spawn) -> None:
     chrome_bin = _chromium()
     if chrome_bin is None:
