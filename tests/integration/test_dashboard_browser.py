@@ -132,7 +132,6 @@ def test_web_viewer_shows_a_realtime_run_over_zenoh_in_headless_chromium(tmp_pat
         t0 = time.monotonic()
         sep = "&" if "?" in url else "?"
         cdp.call("Page.navigate", url=url + sep + "renderer=webgl")  # SwiftShader has WebGL, not WebGPU
-        during_run = run.running
 
         # The 43 MB wasm compiles and the first SwiftShader frame renders in ~25-35 s on 2 idle cores
         # (most of it in Chromium's GPU process), more on a loaded host; a capture blocks while the
@@ -172,8 +171,7 @@ def test_web_viewer_shows_a_realtime_run_over_zenoh_in_headless_chromium(tmp_pat
         elapsed = time.monotonic() - t0
         (tmp_path / "dashboard.png").write_bytes(png)
         distinct, std, series = stats
-        where = (f"after {elapsed:.0f} s (navigated {'during' if during_run else 'after'} the run); "
-                 f"last screenshot: {tmp_path / 'dashboard.png'}")
+        where = f"after {elapsed:.0f} s (navigated after the run); last screenshot: {tmp_path / 'dashboard.png'}"
         ncpu = os.cpu_count() or 1
         load_after = os.getloadavg()[0]
         # Chromium itself adds ~1 per CPU here; other jobs on a shared host can make it take minutes
