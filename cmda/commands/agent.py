@@ -8,15 +8,13 @@ import time
 from pathlib import Path
 
 from cmda.commands.base import (
-    DEFAULT_TLS_ENDPOINT,
     CliError,
     ExitCode,
     add_await_dashboard,
     add_zenoh_arguments,
     await_dashboard,
-    load_certs,
     load_experiment,
-    open_secure,
+    open_tls_client,
     open_zenoh,
     positive_steps,
     run_id,
@@ -102,15 +100,12 @@ def _open(args: argparse.Namespace):
         return open_zenoh(f"agent-{args.id}", args, listen_default=None)
     from cmda.transport import security
 
-    if args.listen:
-        raise CliError("--listen: with --tls an agent is a client of the coordinator; expected --connect only")
-    rc = load_certs(args)
-    if args.id not in rc.agents:
-        raise CliError(f"--tls {rc.dir}: expected a certificate for agent {args.id} "
-                       f"({security.agent_identity(args.id)}.pem), got agents {sorted(rc.agents)}")
-    connect = args.connect or [DEFAULT_TLS_ENDPOINT]
-    tr = open_secure(f"agent-{args.id}", args,
-                     lambda: security.client_settings(rc.ca, rc.agents[args.id], connect, open_timeout_s=args.wait),
-                     what=security.agent_identity(args.id))
-    print(f"agent {args.id}: mutual TLS to {', '.join(connect)} as {security.agent_identity(args.id)}", flush=True)
+    def pick(rc):
+        if args.id not in rc.agents:
+            raise CliError(f"--tls {rc.dir}: expected a certificate for agent {args.id} "
+                           f"({security.agent_identity(args.id)}.pem), got agents {sorted(rc.agents)}")
+        return rc.agents[args.id], security.agent_identity(args.id)
+
+    tr, connect, identity = open_tls_client(f"agent-{args.id}", args, "an agent", pick, open_timeout_s=args.wait)
+    print(f"agent {args.id}: mutual TLS to {', '.join(connect)} as {identity}", flush=True)
     return tr

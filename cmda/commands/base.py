@@ -181,6 +181,23 @@ def open_secure(name: str, args: argparse.Namespace, settings_of: Any, *, what: 
                        f"({str(exc).splitlines()[0][:200]})") from None
 
 
+def open_tls_client(name: str, args: argparse.Namespace, role: str, pick: Any, *,
+                    open_timeout_s: float) -> tuple[Any, list[str], str]:
+    """``--tls DIR`` for a client of the coordinator's router (an agent, an observer): one line for the user
+    on any failure. ``pick(certs)`` returns ``(certificate, identity)`` or raises :class:`CliError`;
+    returns ``(transport, connect endpoints, identity)``."""
+    from cmda.transport import security
+
+    if args.listen:
+        raise CliError(f"--listen: with --tls {role} is a client of the coordinator; expected --connect only")
+    rc = load_certs(args)
+    cert, identity = pick(rc)
+    connect = args.connect or [DEFAULT_TLS_ENDPOINT]
+    tr = open_secure(name, args, lambda: security.client_settings(rc.ca, cert, connect, open_timeout_s=open_timeout_s),
+                     what=identity)
+    return tr, connect, identity
+
+
 def design(exp: Any) -> Any:
     """Every agent's offline design (bounds, sets, LQR terms); a failure is one line naming the agent."""
     from coordinator.design import design_agent, nominal

@@ -22,8 +22,7 @@ from cmda.commands.base import (
     CliError,
     ExitCode,
     add_security_arguments,
-    load_certs,
-    open_secure,
+    open_tls_client,
     open_zenoh,
     run_id,
 )
@@ -61,16 +60,13 @@ def _open(args: argparse.Namespace):
         return open_zenoh(f"dashboard-{os.getpid()}", args, listen_default=None)
     from cmda.transport import security
 
-    if args.listen:
-        raise CliError("--listen: with --tls the dashboard is a client of the coordinator; expected --connect only")
-    rc = load_certs(args)
-    if args.observer not in rc.observers:
-        raise CliError(f"--observer: expected one of the observer certificates of {rc.dir} {sorted(rc.observers)}, "
-                       f"got {args.observer!r}")
-    connect = args.connect or [DEFAULT_TLS_ENDPOINT]
-    return open_secure(f"dashboard-{os.getpid()}", args,
-                       lambda: security.client_settings(rc.ca, rc.observers[args.observer], connect, open_timeout_s=60),
-                       what=security.observer_identity(args.observer))
+    def pick(rc):
+        if args.observer not in rc.observers:
+            raise CliError(f"--observer: expected one of the observer certificates of {rc.dir} "
+                           f"{sorted(rc.observers)}, got {args.observer!r}")
+        return rc.observers[args.observer], security.observer_identity(args.observer)
+
+    return open_tls_client(f"dashboard-{os.getpid()}", args, "the dashboard", pick, open_timeout_s=60)[0]
 
 
 def run(args: argparse.Namespace) -> int:
