@@ -103,10 +103,11 @@ def feature_bound(features: Features, X: Box, t_max: float) -> float:
         return 1.0
     pts = sample_points(X)
     ts = np.linspace(0.0, max(t_max, 2 * np.pi), 200) if features.time_dependent else np.array([0.0])
+    phi = features.phi.map(pts.shape[0])  # every grid point in one call (a Python loop took 0.1-0.3 s per agent)
     best = 0.0
     for t in ts:
-        for x in pts:
-            best = max(best, float(np.linalg.norm(features(x, float(t)))))
+        vals = np.asarray(phi(pts.T, float(t)), dtype=float).reshape(features.q, pts.shape[0])
+        best = max(best, float(np.max(np.sqrt(np.sum(vals * vals, axis=0)))))
     return best
 
 

@@ -118,7 +118,9 @@ class Membership:
         self.recorder.put_static(f"{aid}/gov_u", ref.u)
         self.recorder.put_static(f"{aid}/gov_offset", np.asarray(joined.offset, dtype=np.int64))
         info = DesignInfo(self.header(step), aid, d.X_r.lo, d.X_r.hi, d.U_r.lo, d.U_r.hi, ref.x, ref.u)
-        self.tr.publish(keys.telemetry(self.run_id, "design", aid), codec.encode(info))
+        k = keys.telemetry(self.run_id, "design", aid)
+        if self.tr.has_subscribers(k):
+            self.tr.publish(k, codec.encode(info))
         s.rebuilt = j_step < step
         how = (f"rebuilt from its report (join at step {j_step})" if s.rebuilt else
                f"joined at step {step}" + (" mid-run, without a status: the reference starts here" if step else ""))
@@ -153,6 +155,7 @@ class Membership:
             agents[aid] = {"joined": s.joined is not None, "done": s.done, "lost": s.lost,
                            "given_up": s.given_up, "failed": s.failed, "losses": s.losses,
                            "lost_s": round(s.lost_total, 3), "rebuilt": s.rebuilt, "superseded": s.superseded,
+                           "late": s.late, "deferred": s.deferred, "tardy": s.tardy,
                            "laws_sent": s.law_sent,
                            "fallback": (lambda f: None if f is None else
                                         {"certificate": f.certificate, "level_nominal": f.level_nominal,
@@ -168,7 +171,7 @@ class Membership:
         all_step = [v for s in self.served.values() for v in s.step_ms]
         return {"agents": agents, "solve_ms": percentiles(all_solve), "step_ms": percentiles(all_step),
                 "decode_errors": self.decode_errors, "rejected": dict(self.rejected), "failed": self.failed,
-                "incarnation": self.incarnation, "timed_out": self.timed_out,
+                "incarnation": self.incarnation, "timed_out": self.timed_out, "ticks": self.tick_counters(),
                 "sessions": ({"impostor_attempts": self.sessions.impostor_attempts,
                               "unknown_sessions": self.sessions.unknown_sessions,
                               "bound": sorted(self.sessions.seen)}

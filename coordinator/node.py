@@ -58,27 +58,20 @@ from cmda.scenario.experiment import Experiment
 from cmda.transport import security
 from cmda.transport.base import Transport
 from cmda.wire import codec, keys, validate
-from cmda.wire.messages import (
-    AgentStatus,
-    Command,
-    CoordinatorTelemetry,
-    Envelope,
-    Event,
-    FinalAck,
-    Observation,
-)
-from coordinator.controller import Joined, controllers
+from cmda.wire.messages import AgentStatus, Envelope, Event, FinalAck, Observation
+from coordinator.batching import BATCH_MIN
+from coordinator.controller import controllers
 from coordinator.design import AgentDesign, design_all
 from coordinator.fallback import FallbackDesign
 from coordinator.membership import Membership
 from coordinator.record import coordinator_arrays
 from coordinator.served import Served, Timeouts
+from coordinator.serving import INTERNAL, Request, Serving
 
 ROLE = keys.COORDINATOR
 ALIVE = "__alive__/"  # inbox marker: an agent's liveliness token appeared (b"1") or disappeared (b"0")
 LINK = "__link__/"    # inbox marker: a remote session connected (b"1<zid> <identity>") or left (b"0...")
 SLACK_S = 1.0         # realtime: seconds of network delay and jitter allowed in an observation's step window
-INTERNAL = "internal-error"  # a message whose handling raised: dropped, counted, reported
 REPORT_WAIT_S = 2.0   # an agent met mid-run is joined from its report (AgentStatus, sent at least every second
 #                       while it is lost); only after this long without one from its current state
 
@@ -88,13 +81,14 @@ def new_incarnation() -> str:
     return secrets.token_hex(8)
 
 
-class CoordinatorNode(Membership, NodeBase):
+class CoordinatorNode(Membership, Serving, NodeBase):
     def __init__(self, exp: Experiment, transport: Transport, run_id: str, *, clock: Clock | None = None,
                  adapt: bool = True, designs: dict[str, AgentDesign] | None = None,
                  downlinks: dict[str, Any] | None = None, incarnation: str | None = None,
                  sessions: Mapping[str, str] | None = None, monotonic: Any = time.monotonic,
-                 record_dir: Path | None = None):
+                 record_dir: Path | None = None, batch_min: int = BATCH_MIN):
         super().__init__(run_id, ROLE, monotonic=monotonic)
+        self._init_serving(batch_min)
         self.exp, self.tr, self.adapt = exp, transport, adapt
         self.incarnation = incarnation if incarnation is not None else new_incarnation()
         self.sessions = security.Sessions(dict(sessions)) if sessions is not None else None
@@ -137,7 +131,8 @@ class CoordinatorNode(Membership, NodeBase):
 
     def event(self, level: str, text: str) -> None:
         self.log(level, text)
-        self.tr.publish(self._k_event, codec.encode(Event(self.header(0), level, text)))
+        if self.tr.has_subscribers(self._k_event):
+            self.tr.publish(self._k_event, codec.encode(Event(self.header(0), level, text)))
 
     # ----------------------------------------------------------------- protocol
 
@@ -231,7 +226,7 @@ class CoordinatorNode(Membership, NodeBase):
         else:  # predict: the nominal model with the MPC component the agent applied if our last command
             # arrived; u^a is taken to cancel the disturbance, as in the MPC's own prediction
             x_pred = a.model.step(s.x_hat, a.U.clip(s.u_m + s.u_a) - s.u_a)
-        self._serve(aid, s, joined, step, x_pred, s.u_a, predicted=True, arrival=None, t_in=time.perf_counter())
+        self._request(Request(aid, s, joined, step, x_pred, s.u_a, True, None, time.perf_counter(), None))
 
     def _on_observation(self, aid: str, s: Served, obs: Observation, arrival: float | None = None) -> None:
         t_in = time.perf_counter()
@@ -277,41 +272,8 @@ class CoordinatorNode(Membership, NodeBase):
         if src is not None:
             s.acked[src] += 1
         u_a = obs.u_a if self.adapt else np.zeros_like(obs.u_a)
-        self._serve(aid, s, joined, step, obs.x, u_a, predicted=False, arrival=arrival, t_in=t_in)
-
-    def _serve(self, aid: str, s: Served, joined: Joined, step: int, x: np.ndarray, u_a: np.ndarray, *,
-               predicted: bool, arrival: float | None, t_in: float) -> None:
-        s.last_step = step
-        s.served_at = self._monotonic()
-        s.x_hat, s.u_a = np.asarray(x, float), np.asarray(u_a, float)
-        plan = s.ctrl.command(joined, step, x, u_a, s.last_result)
-        r = s.last_result = plan.result
-        self._count_solve(aid, s, step, r)
-        s.u_m = r.u_plan[0]
-        cmd = Command(self.header(step), self.incarnation, step, step, r.u_plan, r.x_plan, plan.x_ref, plan.u_ref,
-                      r.ok, r.solve_ms, predicted)
-        data = codec.encode(cmd)
-        link = self.downlinks.get(aid)
-        if link is None:
-            self.tr.publish(keys.cmd(self.run_id, aid), data)
-        else:
-            at = self.clock.tick_at(step)  # lockstep: sent when the observation (or its virtual arrival) is in
-            if link.send(data, step, at if arrival is None else max(at, arrival)):
-                from cmda.transport.emulated import link_telemetry
-
-                self.tr.publish(keys.telemetry(self.run_id, "link", f"{aid}-down"),
-                                codec.encode(link_telemetry(self.header(step), link)))
-        step_ms = (time.perf_counter() - t_in) * 1e3
-        self.recorder.append({f"{aid}/steps": step, f"{aid}/x_ref": plan.x_ref, f"{aid}/u_ref": plan.u_ref,
-                              f"{aid}/solve_ms": r.solve_ms, f"{aid}/step_ms": step_ms, f"{aid}/ok": r.ok,
-                              f"{aid}/predicted": predicted})
-        s.solves += 1
-        s.solve_ms.append(r.solve_ms)
-        s.step_ms.append(step_ms)
-        active = sum(1 for v in self.served.values() if v.active)
-        tel = CoordinatorTelemetry(self.header(step), aid, r.solve_ms, step_ms, r.ok, predicted, s.mpc_failures,
-                                   active)
-        self.tr.publish(self._k_tel, codec.encode(tel))
+        self._request(Request(aid, s, joined, step, obs.x, u_a, False, arrival, t_in,
+                              self._deadline(step, obs.header.send_time)))
 
     # ----------------------------------------------------------------- drivers
 
@@ -378,8 +340,14 @@ class CoordinatorNode(Membership, NodeBase):
                     old, msg = msg, old
                 self.served[aid].superseded += 1
             newest[aid] = msg
-        for aid, msg in newest.items():
-            self.safely(self._use, aid, self.served[aid], msg)
+        self._collect = []  # one tick: every agent's newest observation, served together
+        try:
+            for aid, msg in newest.items():
+                self.safely(self._use, aid, self.served[aid], msg)
+        finally:
+            reqs, self._collect = self._collect, None
+        if reqs:
+            self.safely(self._serve_tick, reqs)
 
     # ----------------------------------------------------------------- outputs
 

@@ -42,7 +42,12 @@ class Served:
         self.last_step = -1
         self.last_seq = 0
         self.served_at = 0.0                   # monotonic time of the last observation served
+        self.served_order = 0                  # when, in the coordinator's order of service (0: never served)
         self.superseded = 0                    # observations dropped because a newer one was waiting
+        self.late = 0                          # observations dropped: past their deadline in an overloaded tick
+        self.deferred = 0                      # observations not served: an overloaded tick (coordinator.ticks)
+        self.tardy = 0                         # observations served past their deadline (a tick not overloaded)
+        self.cost_s: float | None = None       # what serving it costs, recent mean [s] (the tick scheduler's)
         self.solves = 0                        # (every served step is in the record; these are recent windows)
         self.solve_ms: deque[float] = deque(maxlen=KEPT)
         self.step_ms: deque[float] = deque(maxlen=KEPT)

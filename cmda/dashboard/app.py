@@ -39,12 +39,12 @@ from cmda.scenario.experiment import Signals
 from cmda.wire import keys, validate
 from cmda.wire import messages as msg
 
-TELEMETRY = (msg.AgentTelemetry, msg.CoordinatorTelemetry, msg.LinkTelemetry, msg.AgentInfo, msg.DesignInfo,
-             msg.Event)
+TELEMETRY = (msg.AgentTelemetry, msg.CoordinatorTelemetry, msg.CoordinatorTick, msg.LinkTelemetry, msg.AgentInfo,
+             msg.DesignInfo, msg.Event)
 # telemetry kind -> (the message type it carries, its sender: "key" = the key's last chunk, None = not checked)
-KINDS: dict[str, tuple[type, str | None]] = {
+KINDS: dict[str, tuple[type | tuple[type, ...], str | None]] = {
     "agent": (msg.AgentTelemetry, "key"), "agent_info": (msg.AgentInfo, "key"), "event": (msg.Event, "key"),
-    "coordinator": (msg.CoordinatorTelemetry, keys.COORDINATOR), "design": (msg.DesignInfo, keys.COORDINATOR),
+    "coordinator": ((msg.CoordinatorTelemetry, msg.CoordinatorTick), keys.COORDINATOR), "design": (msg.DesignInfo, keys.COORDINATOR),
     "link": (msg.LinkTelemetry, None),  # <agent>-up comes from the agent, <agent>-down from the coordinator
 }
 
@@ -148,20 +148,24 @@ class Dashboard:
         except Exception as exc:  # noqa: BLE001 - anything a hostile payload triggers
             self._drop("undecodable", f"{key}: {type(exc).__name__}: {exc}")
             return
-        try:
-            if self.mapper.add(m):
-                notes = self.coverage.add(m)
-                self._emit(self.mapper.drain())
-                for note in notes:
-                    self._say(note.text.removeprefix("[dashboard] "))
-                    self.recording.log_event(note)
-            else:
-                self.ignored += 1
+        try:  # a coordinator tick holds the CoordinatorTelemetry of every agent it served (issue #22)
+            for part in (m.rows() if isinstance(m, msg.CoordinatorTick) else (m,)):
+                self._add(part)
         except Exception as exc:  # noqa: BLE001 - an observer must never take the caller down
             self._drop("invalid", f"{key}: {type(exc).__name__}: {exc}")
             return
         if self.mapper.pending and time.monotonic() - self._last_flush > self.max_latency_s:
             self.flush()
+
+    def _add(self, m: Any) -> None:
+        if self.mapper.add(m):
+            notes = self.coverage.add(m)
+            self._emit(self.mapper.drain())
+            for note in notes:
+                self._say(note.text.removeprefix("[dashboard] "))
+                self.recording.log_event(note)
+        else:
+            self.ignored += 1
 
     def tick(self) -> None:
         """Flush if the oldest buffered row is older than ``max_latency_s`` (call it when idle)."""

@@ -49,6 +49,11 @@ class Transport(ABC):
         """
         return True
 
+    def has_subscribers(self, key: str) -> bool:
+        """Does some subscriber match ``key`` right now? Cheap enough to ask before every publish: a node
+        skips building telemetry nobody receives (issue #22). Without a way to know: True."""
+        return True
+
 
 def free_port() -> int:
     """A TCP port that is free on 127.0.0.1 right now."""

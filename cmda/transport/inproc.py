@@ -57,6 +57,10 @@ class InprocTransport(Transport):
         self.bus._subs.append(entry)
         return entry
 
+    def has_subscribers(self, key: str) -> bool:
+        """Answered from the bus's subscriptions (the delivery that :meth:`InprocBus.pump` makes)."""
+        return any(keys.matches(pattern, key) for pattern, _ in self.bus._subs)
+
     def declare_token(self, key: str) -> Any:
         self._mine.append(key)
         self.bus.token(key, True)

@@ -93,6 +93,7 @@ class ZenohTransport(Transport):
                 else zenoh_config(listen=listen, connect=connect, config_file=config_file, lease_ms=lease_ms))
         self.session = zenoh.open(conf)
         self._pubs: dict[str, Any] = {}
+        self._matching: dict[str, list[bool]] = {}  # key -> [has matching subscribers], kept by a listener
         self._handles: list[Any] = []
         self._lock = threading.Lock()
         self._closed = False
@@ -124,6 +125,25 @@ class ZenohTransport(Transport):
                 return False
             time.sleep(0.005)
         return True
+
+    def has_subscribers(self, key: str) -> bool:
+        """Zenoh's publisher matching status of ``key``, kept by a matching listener declared on its first query
+        (reading the flag costs nothing; the status itself is Zenoh's, so it also holds through a router)."""
+        flag = self._matching.get(key)
+        if flag is None:
+            pub = self._publisher(key)
+            with self._lock:
+                flag = self._matching.get(key)
+                if flag is None:
+                    flag = [bool(pub.matching_status.matching)]
+
+                    def on_status(status: Any, flag: list[bool] = flag) -> None:  # Zenoh's thread
+                        flag[0] = bool(status.matching)
+
+                    self._handles.append(pub.declare_matching_listener(on_status))
+                    flag[0] = bool(pub.matching_status.matching)  # a change before the listener was there
+                    self._matching[key] = flag
+        return flag[0]
 
     def linked(self) -> bool:
         """Does this session have a Zenoh link to another peer or to a router right now?"""

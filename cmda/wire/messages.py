@@ -132,6 +132,38 @@ class CoordinatorTelemetry:
 
 
 @dataclass(frozen=True)
+class CoordinatorTick:
+    """Coordinator -> observers (``tel/coordinator/coordinator``), once per tick (issue #22): the solve of every
+    agent served in one turn of its loop, one column per field (``agents`` is their ids joined by ``,``;
+    ``ok`` and ``predicted`` are 0/1), and the tick's own figures. :meth:`rows` gives the
+    :class:`CoordinatorTelemetry` of each agent (what the coordinator sent per agent before). A tick with
+    more agents than one ``str`` field holds is sent as several."""
+
+    TYPE_ID: ClassVar[int] = 13
+    header: Header
+    agents: str
+    steps: np.ndarray        # (k,)
+    solve_ms: np.ndarray     # (k,)
+    step_ms: np.ndarray      # (k,)
+    ok: np.ndarray           # (k,) 0/1
+    predicted: np.ndarray    # (k,) 0/1
+    failures: np.ndarray     # (k,) MPC failures of each agent so far
+    active_agents: int
+    tick_ms: float           # the whole tick: scheduling, solves, commands
+    late: int                # observations dropped in this tick: past their deadline
+    deferred: int            # agents not served in this tick: overload
+    overloaded_ticks: int    # ticks so far with deferred agents
+
+    def rows(self) -> tuple[CoordinatorTelemetry, ...]:
+        h = self.header
+        ids = self.agents.split(",") if self.agents else []
+        return tuple(CoordinatorTelemetry(Header(h.version, h.run_id, h.sender, h.seq, int(st), h.send_time), a,
+                                          float(sm), float(pm), bool(ok), bool(pr), int(f), self.active_agents)
+                     for a, st, sm, pm, ok, pr, f in zip(ids, self.steps, self.solve_ms, self.step_ms, self.ok,
+                                                         self.predicted, self.failures))
+
+
+@dataclass(frozen=True)
 class LinkTelemetry:
     TYPE_ID: ClassVar[int] = 7
     header: Header
@@ -239,5 +271,5 @@ class FinalAck:
 
 MESSAGE_TYPES: tuple[type, ...] = (Observation, Command, AgentTelemetry, AgentInfo, DesignInfo,
                                    CoordinatorTelemetry, LinkTelemetry, Event, Envelope, FallbackLaw, AgentStatus,
-                                   FinalAck)
+                                   FinalAck, CoordinatorTick)
 

@@ -16,6 +16,7 @@ from cmda.wire.messages import (
     PROTOCOL_VERSION,
     Command,
     CoordinatorTelemetry,
+    CoordinatorTick,
     DesignInfo,
     Envelope,
     Event,
@@ -79,7 +80,9 @@ class Setup:
         return n
 
     def of(self, cls):
-        return [m for m in self.tel if isinstance(m, cls)]
+        """The telemetry of type ``cls`` (a coordinator tick's rows count as CoordinatorTelemetry)."""
+        flat = [r for m in self.tel for r in (m.rows() if isinstance(m, CoordinatorTick) else (m,))]
+        return [m for m in flat if isinstance(m, cls)]
 
 
 def test_serves_an_observation_with_a_command(exp, designs):

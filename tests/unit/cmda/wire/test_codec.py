@@ -75,6 +75,8 @@ EXAMPLES += [
     msg.AgentStatus(hdr(), 2, 3.25, "0123456789abcdef", True, 1, 0, np.array([-10.0, 6.0]), 41, 40,
                     np.arange(20.0).reshape(20, 1), 7, 1),
     msg.FinalAck(hdr(), "0123456789abcdef"),
+    msg.CoordinatorTick(hdr(), "a1,a2,a3", np.array([4.0, 5.0, 4.0]), np.array([0.1, 0.2, float("nan")]),
+                        np.ones(3), np.array([1.0, 0.0, 1.0]), np.zeros(3), np.array([0.0, 1.0, 2.0]), 3, 0.7, 1, 2, 5),
 ]
 
 

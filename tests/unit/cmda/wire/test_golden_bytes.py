@@ -37,6 +37,9 @@ BUILD = {
     "AgentStatus": lambda h: m.AgentStatus(h, 1, 0.5, "00112233aabbccdd", True, 2, 0, np.array([-1.0, 1.0]), 3, 2,
                                            np.array([[1.0], [2.0]]), 4, 0),
     "FinalAck": lambda h: m.FinalAck(h, "00112233aabbccdd"),
+    "CoordinatorTick": lambda h: m.CoordinatorTick(h, "a1,a2", np.array([3.0, 4.0]), np.array([0.5, 0.25]),
+                                                   np.array([0.75, 1.0]), np.array([1.0, 0.0]), np.array([0.0, 1.0]),
+                                                   np.array([0.0, 2.0]), 2, 1.5, 1, 0, 1),
 }
 
 GOLDEN = {
@@ -104,6 +107,13 @@ GOLDEN = {
         "434d0c0200000000000000020072310200613107000000000000000300000000000000000000000000f83f1000303031"
         "31323233336161626263636464"
     ),
+    "CoordinatorTick": (
+        "434d0d0200000000000000020072310200613107000000000000000300000000000000000000000000f83f050061312c"
+        "61320102000000000000000000084000000000000010400102000000000000000000e03f000000000000d03f01020000"
+        "00000000000000e83f000000000000f03f0102000000000000000000f03f000000000000000001020000000000000000"
+        "000000000000000000f03f0102000000000000000000000000000000000000400200000000000000000000000000f83f"
+        "010000000000000000000000000000000100000000000000"
+    ),
 }
 
 
@@ -123,4 +133,13 @@ def test_golden_bytes(name):
     for f in back.__dataclass_fields__:
         a, b = getattr(back, f), getattr(message, f)
         assert np.array_equal(a, b) if isinstance(a, np.ndarray) else a == b, f
+
+
+def test_a_coordinator_tick_gives_each_agents_coordinator_telemetry():
+    tick = BUILD["CoordinatorTick"](HEADER)
+    rows = tick.rows()
+    assert [r.agent for r in rows] == ["a1", "a2"] and [r.header.step for r in rows] == [3, 4]
+    assert rows[1] == m.CoordinatorTelemetry(m.Header(2, "r1", "a1", 7, 4, 1.5), "a2", 0.25, 1.0, False, True, 2, 2)
+    empty = m.CoordinatorTick(HEADER, "", *(np.zeros(0),) * 6, 0, 0.1, 3, 0, 1)
+    assert empty.rows() == ()
 
