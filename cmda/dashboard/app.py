@@ -44,7 +44,8 @@ TELEMETRY = (msg.AgentTelemetry, msg.CoordinatorTelemetry, msg.CoordinatorTick, 
 # telemetry kind -> (the message type it carries, its sender: "key" = the key's last chunk, None = not checked)
 KINDS: dict[str, tuple[type | tuple[type, ...], str | None]] = {
     "agent": (msg.AgentTelemetry, "key"), "agent_info": (msg.AgentInfo, "key"), "event": (msg.Event, "key"),
-    "coordinator": ((msg.CoordinatorTelemetry, msg.CoordinatorTick), keys.COORDINATOR), "design": (msg.DesignInfo, keys.COORDINATOR),
+    "coordinator": ((msg.CoordinatorTelemetry, msg.CoordinatorTick), keys.COORDINATOR),
+    "design": (msg.DesignInfo, keys.COORDINATOR),
     "link": (msg.LinkTelemetry, None),  # <agent>-up comes from the agent, <agent>-down from the coordinator
 }
 
