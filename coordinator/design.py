@@ -133,6 +133,24 @@ def _meaningful(exp: Experiment, a: NominalAgent, Qf: np.ndarray, delta_phi: flo
                          f"||phi||^2 / (epsilon + ||phi||^2) negligible: use --no-adapt), got {exp.epsilon:.3g}")
 
 
+_LQR: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}  # (A, B, Q, R) -> (K, P): agents of one model share it
+
+
+def _lqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`coordinator.tightening.lqr_gain`, solved once per distinct ``(A, B, Q, R)`` (a fleet of one model
+    solved the same DARE per agent: 8-20 ms each); copies, so no caller shares an array."""
+    from coordinator.tightening import lqr_gain
+
+    arrs = [np.ascontiguousarray(v, dtype=float) for v in (A, B, Q, R)]
+    key = b"|".join(repr(v.shape).encode() + v.tobytes() for v in arrs)
+    if key not in _LQR:
+        if len(_LQR) > 256:
+            _LQR.clear()
+        _LQR[key] = lqr_gain(*arrs)
+    K, P = _LQR[key]
+    return K.copy(), P.copy()
+
+
 def design_agent(exp: Experiment, spec: AgentSpec | NominalAgent) -> AgentDesign:
     a = spec if isinstance(spec, NominalAgent) else nominal(spec)
     Q_mpc, R_mpc = a.mpc.Q, a.mpc.R
@@ -145,9 +163,7 @@ def design_agent(exp: Experiment, spec: AgentSpec | NominalAgent) -> AgentDesign
     U_prime = Box(a.U.lo + ua_max, a.U.hi - ua_max)
     info: dict[str, Any] = {"mode": a.tightening.mode}
     if a.mpc.Qf is None:
-        from coordinator.tightening import lqr_gain
-
-        _, Qf = lqr_gain(a.model.A, a.model.B, Q_mpc, R_mpc)
+        _, Qf = _lqr(a.model.A, a.model.B, Q_mpc, R_mpc)
     else:
         Qf = a.mpc.Qf
     _meaningful(exp, a, Qf, delta_phi)
@@ -155,11 +171,11 @@ def design_agent(exp: Experiment, spec: AgentSpec | NominalAgent) -> AgentDesign
     if isinstance(t, GivenTightening):
         X_r, U_r = t.X_r, t.U_r
     elif isinstance(t, AutoTightening):
-        from coordinator.tightening import lqr_gain, tighten_box
+        from coordinator.tightening import tighten_box
 
         Qt = t.Q if t.Q is not None else Q_mpc
         Rt = t.R if t.R is not None else R_mpc
-        K_anc, _ = lqr_gain(a.model.A, a.model.B, Qt, Rt)
+        K_anc, _ = _lqr(a.model.A, a.model.B, Qt, Rt)
         if np.any(U_prime.lo > U_prime.hi):  # Lemma 2 fails: nothing left to tighten
             return AgentDesign(a, delta_phi, delta_g, ua_max, w_prime, U_prime, Box(a.X.lo, a.X.hi), U_prime, Qf,
                                Q_mpc, R_mpc, Q_gov, R_gov, {**info, "empty": True, "K": K_anc.tolist()})

@@ -129,14 +129,26 @@ class Membership:
         self._send_law(aid, s)
         return joined
 
-    def prepare(self) -> None:
+    def prepare(self, budget_s: float | None = None) -> None:
         """Every agent's governor from the scenario's ``x0`` and its MPC, before serving
-        (:meth:`AgentController.prepare`); a failing one is left to the join, which reports it."""
-        for s in self.served.values():
-            try:
-                s.ctrl.prepare()
-            except Exception:  # noqa: BLE001, S110 - the join solves again and reports the failure as an event
-                pass
+        (:meth:`AgentController.prepare`); a failing one is left to the join, which reports it. ``budget_s``: stop
+        after that long; the others are prepared while the node is idle (:meth:`prepare_next`) or at their join,
+        so that a large fleet's first commands do not wait for every agent's governor (issue #22)."""
+        t_end = None if budget_s is None else time.perf_counter() + budget_s
+        while self._unprepared and (t_end is None or time.perf_counter() < t_end):
+            self.prepare_next()
+
+    def prepare_next(self) -> bool:
+        """Prepare the next agent not yet prepared nor joined; False when there is none."""
+        while self._unprepared:
+            s = self.served[self._unprepared.pop()]
+            if s.joined is None and s.failed is None:
+                try:
+                    s.ctrl.prepare()
+                except Exception:  # noqa: BLE001, S110 - the join solves again and reports the failure as an event
+                    pass
+                return True
+        return False
 
     def _count_solve(self, aid: str, s: Served, step: int, r: MpcResult) -> None:
         """Count a retried or failed solve and report it as an event with the solver's own statuses."""

@@ -88,13 +88,13 @@ class CoordinatorNode(Membership, Serving, NodeBase):
                  sessions: Mapping[str, str] | None = None, monotonic: Any = time.monotonic,
                  record_dir: Path | None = None, batch_min: int = BATCH_MIN):
         super().__init__(run_id, ROLE, monotonic=monotonic)
-        self._init_serving(batch_min)
         self.exp, self.tr, self.adapt = exp, transport, adapt
         self.incarnation = incarnation if incarnation is not None else new_incarnation()
         self.sessions = security.Sessions(dict(sessions)) if sessions is not None else None
         self.clock: Clock = clock if clock is not None else LockstepClock(exp.dt, exp.runtime.deadline)
         self.designs = designs or design_all(exp)
         self.served = {aid: Served(c) for aid, c in controllers(self.designs, adapt=adapt).items()}
+        self._init_serving(batch_min)
         self.shapes = {aid: validate.Shapes(d.agent.model.d, d.agent.model.m, d.agent.mpc.horizon)
                        for aid, d in self.designs.items()}
         self.downlinks: dict[str, LinkSender] = {}
@@ -260,7 +260,12 @@ class CoordinatorNode(Membership, Serving, NodeBase):
                 s.report_wait = now if s.report_wait is None else s.report_wait
                 if now - s.report_wait < REPORT_WAIT_S:
                     return
+            if self._collect is not None and self._join_spent > self.join_budget_s:
+                self._backlog[aid] = (obs, arrival)  # this turn's joins have had their time: the next turn's
+                return
+            t_join = time.perf_counter()
             joined = self._join(aid, s, step, obs.x)
+            self._join_spent += time.perf_counter() - t_join
             if joined is None:
                 return
             codegen_error = getattr(joined.mpc, "codegen_error", None)
@@ -305,10 +310,14 @@ class CoordinatorNode(Membership, Serving, NodeBase):
         are now, not where they were."""
         while not self.done and not (stop is not None and stop.is_set()):
             try:
-                batch = [self.inbox.get(timeout=wake)]
+                batch = [self.inbox.get(timeout=0.0 if self._backlog else wake)]
             except queue.Empty:
-                self.housekeeping()
-                continue
+                if self._backlog:
+                    batch = []  # joins waiting from the last turn
+                else:
+                    self.prepare_next()  # idle: the next agent's governor and MPC ahead of its join
+                    self.housekeeping()
+                    continue
             while True:
                 try:
                     batch.append(self.inbox.get_nowait())
@@ -328,6 +337,8 @@ class CoordinatorNode(Membership, Serving, NodeBase):
                 continue
             aid, msg = got
             if isinstance(msg, AgentStatus) or (isinstance(msg, Observation) and msg.final):
+                if isinstance(msg, Observation):
+                    self._backlog.pop(aid, None)
                 if aid in newest and isinstance(msg, Observation):
                     self.safely(self._use, aid, self.served[aid], newest.pop(aid))  # its step before the final
                 self.safely(self.dispatch, aid, msg)
@@ -341,7 +352,12 @@ class CoordinatorNode(Membership, Serving, NodeBase):
                 self.served[aid].superseded += 1
             newest[aid] = msg
         self._collect = []  # one tick: every agent's newest observation, served together
+        self._join_spent = 0.0
+        waiting, self._backlog = self._backlog, {}
         try:
+            for aid, (obs, arrival) in waiting.items():  # joins left over from the last turn, unless superseded
+                if aid not in newest:
+                    self.safely(self._on_observation, aid, self.served[aid], obs, arrival)
             for aid, msg in newest.items():
                 self.safely(self._use, aid, self.served[aid], msg)
         finally:

@@ -39,6 +39,7 @@ from coordinator.served import KEPT, Served
 from coordinator.ticks import Due, ewma, schedule
 
 INTERNAL = "internal-error"
+JOIN_BUDGET_S = 0.02  # joins (governor, MPC) per turn of run(), the others wait for the next turn: serving goes on
 IDS_BYTES = 60_000  # agent ids per CoordinatorTick (its ``agents`` string has a u16 length)
 
 
@@ -64,6 +65,10 @@ class Serving:
     def _init_serving(self, batch_min: int = BATCH_MIN) -> None:
         self.batcher = BatchSolver(batch_min)
         self._collect: list[Request] | None = None  # a turn of run(): requests wait here for its tick
+        self._backlog: dict[str, tuple[Any, float | None]] = {}  # joins left for the next turn: (observation, arrival)
+        self._join_spent = 0.0  # seconds of joins in this turn
+        self.join_budget_s = JOIN_BUDGET_S
+        self._unprepared = list(reversed(self.served))  # prepared ahead of their join, in the scenario's order
         self._wall = time.time
         self.ticks = 0
         self._served_n = 0  # agent-steps served: the order of service (the scheduler's round robin)

@@ -78,6 +78,10 @@ def _open(args: argparse.Namespace, exp, rid: str):
     return tr, security.identities_from_certs(rc, agents).expected()
 
 
+PREPARE_ALL = 20          # fleets up to this size are prepared whole before serving
+PREPARE_BUDGET_S = 10.0   # larger ones for this long; then serving starts
+
+
 def run(args: argparse.Namespace) -> int:
     from cmda.node.clock import make_clock
     from cmda.transport.emulated import coordinator_downlinks
@@ -102,7 +106,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"coordinator: run {rid}, serving {[a.id for a in exp.agents]} (incarnation {node.incarnation})"
               + (", resuming: controllers are rebuilt from the agents' reports" if args.resume else ""), flush=True)
         if not args.resume:  # the governors and MPCs before the agents start: a first command never waits for them
-            node.prepare()
+            # (a large fleet: for PREPARE_BUDGET_S, the others while idle or at their join, issue #22)
+            node.prepare(None if len(exp.agents) <= PREPARE_ALL else PREPARE_BUDGET_S)
         if args.ready_file:
             Path(args.ready_file).write_text(f"{node.incarnation}\n")
         # before its first telemetry, but never while an agent waits (a message of an agent in the inbox)

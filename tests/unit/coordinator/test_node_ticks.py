@@ -47,6 +47,7 @@ class Fleet:
         self.coord = CoordinatorNode(exp, InprocTransport(self.bus, "coordinator"), RUN, designs=designs,
                                      clock=RealtimeClock(PERIOD, 0.5), batch_min=batch_min)
         self.coord._wall = self.wall
+        self.coord.join_budget_s = 60.0  # every join in its turn (a test of the budget sets its own)
         real = self.coord.batcher.solve
 
         def slow(jobs):  # every solve costs COST on the fake clock
@@ -88,10 +89,14 @@ class Fleet:
 def test_an_overloaded_coordinator_serves_everyone_in_turn_and_says_so(fleet):
     exp, designs = fleet
     f = Fleet(exp, designs)
-    for a in designs:  # the joins (no deadline): everyone is served
+    for a in designs:  # the joins (no deadline): everyone is served, a few each turn
         f.observe(a, 0, f.wall.t)
-    f.turn()
+    for _ in range(len(designs)):
+        f.turn()
+        if all(f.got.values()):
+            break
     assert all(len(c) == 1 for c in f.got.values())
+    joins_tel = len([m for m in f.tel if isinstance(m, CoordinatorTick)])
     ticks = 40
     for step in range(1, ticks + 1):
         f.wall.t = 1000.0 + step * PERIOD
@@ -108,7 +113,7 @@ def test_an_overloaded_coordinator_serves_everyone_in_turn_and_says_so(fleet):
     assert sum(per[a]["deferred"] for a in designs) == t["deferred"]
     assert any("overloaded" in e.text for e in f.tel if isinstance(e, Event))
     ticks_tel = [m for m in f.tel if isinstance(m, CoordinatorTick)]
-    assert len(ticks_tel) == ticks + 1 and all(m.deferred > 0 for m in ticks_tel[1:])
+    assert len(ticks_tel) == ticks + joins_tel and all(m.deferred > 0 for m in ticks_tel[joins_tel:])
     assert sum(len(m.rows()) for m in ticks_tel) == sum(len(c) for c in f.got.values())
 
 
@@ -154,3 +159,26 @@ def test_one_batched_solve_per_tick_and_no_telemetry_without_an_observer(fleet):
     assert f.coord.batcher.batches == 3 and f.coord.batcher.batched == 16 * 3  # a1, a2 share one QP: one batch a tick
     assert not any(k.startswith(f"cmda/{RUN}/tel/") for k, _ in f.bus._queue)
     assert f.bus.delivered == 16 * 3 * 2 + 16  # observations, commands, fallback laws: no telemetry sent
+
+
+def test_joins_wait_for_later_turns_while_the_joined_agents_are_served(fleet):
+    exp, designs = fleet
+    f = Fleet(exp, designs)
+    f.coord.batcher.solve = type(f.coord.batcher).solve.__get__(f.coord.batcher)  # not slowed
+    f.coord.join_budget_s = 0.0  # one join per turn
+    f.observe("a0", 0, f.wall.t)
+    f.turn()
+    assert len(f.got["a0"]) == 1
+    new = [a for a in designs if a != "a0"]
+    for step in range(1, 4):
+        f.wall.t += PERIOD
+        f.observe("a0", step, f.wall.t)
+        for a in new if step == 1 else ():
+            f.observe(a, 0, f.wall.t)
+        f.turn()
+        assert len(f.got["a0"]) == 1 + step  # served every turn, whoever waits to join
+        assert sum(1 for a in new if f.got[a]) == step  # one join a turn
+    while f.coord._backlog:
+        f.turn()  # what run() does while joins wait: a turn without waiting for the inbox
+    assert all(len(f.got[a]) == 1 for a in new)
+    assert f.coord.counters()["agents"]["a5"]["joined"]

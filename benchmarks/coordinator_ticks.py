@@ -1,0 +1,167 @@
+"""The coordinator loop at scale (issue #22): start-up time and tick time against the number of agents.
+
+In-process and lockstep (no network, no agents' processes): ``M`` wing-rock agents
+(:mod:`benchmarks._fleet`) send their observations to a :class:`coordinator.node.CoordinatorNode` on the
+in-process bus, and the node's process driver handles each tick as one turn (``_turn``: every agent's
+newest observation, scheduled, solved, answered). The agents' states follow the nominal model with the
+coordinator's own plans (``x_{t+1} = x_plan[1]``), so every tick solves real QPs.
+
+* **start-up**: from the node's construction (designs, controllers) through ``prepare`` and the turns that
+  join every agent (step 0) until each has its first command; the time of the first command too.
+* **tick**: the wall time of a turn with all ``M`` observations, batched (``BATCH_MIN``) and per agent
+  (``batch_min`` above ``M``), the solve share, and with an observer subscribed (telemetry built and
+  published) or not.
+
+    .venv/bin/python benchmarks/coordinator_ticks.py [--agents 10 100 1000] [--ticks 50] [--out DIR]
+
+``--startup-only`` with ``PYTHONPATH`` pointing at another checkout measures that checkout's start-up
+(the "before" column of docs/performance.md: ``git archive <commit> | tar -x -C DIR``, then
+``cd DIR && PYTHONPATH=DIR python <this checkout>/benchmarks/coordinator_ticks.py --startup-only``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _fleet import fleet_scenario  # noqa: E402
+from _machine import cpu_model  # noqa: E402
+from _out import add_out_argument, write_result  # noqa: E402
+
+RUN = "bench-ticks"
+
+
+def _fleet_nodes(M: int, *, batch_min: int | None = None, observer: bool = False, prepare_budget: float | None = None):
+    from cmda.scenario.load import load_experiment
+    from cmda.transport.inproc import InprocBus, InprocTransport
+    from cmda.wire import codec, keys
+    from cmda.wire.messages import PROTOCOL_VERSION, Command, Header, Observation
+    from coordinator.node import CoordinatorNode
+
+    exp = load_experiment(str(fleet_scenario(M)))
+    bus = InprocBus()
+    t0 = time.perf_counter()
+    kw = {} if batch_min is None else {"batch_min": batch_min}
+    coord = CoordinatorNode(exp, InprocTransport(bus, "coordinator"), RUN, **kw)
+    if "budget_s" in inspect.signature(coord.prepare).parameters:
+        coord.prepare(prepare_budget)
+    else:
+        coord.prepare()
+    t_built = time.perf_counter()
+    if observer:
+        InprocTransport(bus, "dashboard").subscribe(keys.all_telemetry(RUN), lambda k, p: None)
+    agents = InprocTransport(bus, "agents")
+    ids = [a.id for a in exp.agents]
+    x = {a.id: np.asarray(a.x0, float) for a in exp.agents}
+    got: dict[str, Command] = {}
+    seq = dict.fromkeys(ids, 0)
+
+    def on_cmd(k: str, p: bytes) -> None:
+        m = codec.decode(p)
+        if isinstance(m, Command):
+            got[k.rsplit("/", 1)[1]] = m
+
+    agents.subscribe(f"cmda/{RUN}/cmd/*", on_cmd)
+
+    def observe(step: int) -> None:
+        for aid in ids:
+            seq[aid] += 1
+            obs = Observation(Header(PROTOCOL_VERSION, RUN, aid, seq[aid], step, time.time()), x[aid], np.zeros(1),
+                              -1, -1, np.zeros(1), -1, False)
+            agents.publish(keys.obs(RUN, aid), codec.encode(obs))
+
+    def turn() -> float:
+        bus.pump()
+        batch = []
+        while not coord.inbox.empty():
+            batch.append(coord.inbox.get_nowait())
+        t = time.perf_counter()
+        coord._turn(batch)
+        dt = time.perf_counter() - t
+        bus.pump()
+        return dt
+
+    return coord, ids, x, got, observe, turn, t0, t_built
+
+
+def startup(M: int) -> dict:
+    coord, ids, x, got, observe, turn, t0, t_built = _fleet_nodes(M, prepare_budget=None if M <= 20 else 10.0)
+    observe(0)
+    first = None
+    turns = 0
+    while len(got) < M and turns < 100 * M:
+        turn()
+        turns += 1
+        if got and first is None:
+            first = time.perf_counter() - t0
+        if not coord.inbox.qsize() and len(got) < M and not getattr(coord, "_backlog", None):
+            break  # nothing left to do (an old coordinator serves everything in its first turn)
+    t_all = time.perf_counter() - t0
+    return {"agents": M, "built_s": round(t_built - t0, 3), "first_command_s": round(first or float("nan"), 3),
+            "all_joined_s": round(t_all, 3), "joined": len(got), "turns": turns}
+
+
+def ticks(M: int, n: int, *, batch_min: int, observer: bool) -> dict:
+    coord, ids, x, got, observe, turn, *_ = _fleet_nodes(M, batch_min=batch_min, observer=observer)
+    coord.join_budget_s = 1e9  # the join turn is not measured
+    observe(0)
+    turn()
+    times = []
+    for step in range(1, n + 1):
+        for aid in ids:
+            x[aid] = got[aid].x_plan[1]
+        observe(step)
+        times.append(turn() * 1e3)
+    t = np.asarray(times)
+    solve = [v for s in coord.served.values() for v in list(s.solve_ms)[1:]]
+    return {"agents": M, "batch_min": batch_min, "observer": observer, "ticks": n,
+            "tick_ms": {"p50": float(np.percentile(t, 50)), "p99": float(np.percentile(t, 99)), "max": float(t.max())},
+            "per_agent_us_p50": float(np.percentile(t, 50)) * 1e3 / M,
+            "solve_share_ms_p50": float(np.percentile(solve, 50)) if solve else None,
+            "batched": coord.batcher.batched, "cpu_s": time.process_time()}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--agents", type=int, nargs="+", default=[10, 100, 1000])
+    ap.add_argument("--startup", type=int, nargs="+", default=[100, 1000], help="fleet sizes of the start-up runs")
+    ap.add_argument("--ticks", type=int, default=50)
+    ap.add_argument("--startup-only", action="store_true")
+    add_out_argument(ap)
+    args = ap.parse_args()
+    import coordinator
+
+    out: dict = {"cpu": cpu_model(), "cpus": os.cpu_count(), "date": time.strftime("%Y-%m-%d %H:%M"), "code": str(Path(coordinator.__file__).resolve().parents[1]),
+                 "load_before": os.getloadavg(), "startup": [], "ticks": []}
+    for M in args.startup:
+        r = startup(M)
+        out["startup"].append(r)
+        print(f"start-up M={M}: built {r['built_s']} s, first command {r['first_command_s']} s, "
+              f"all {r['joined']} joined {r['all_joined_s']} s", flush=True)
+    if not args.startup_only:
+        from coordinator.batching import BATCH_MIN
+
+        print("| M | batched | observer | tick p50 ms | tick p99 ms | per agent us (p50) |")
+        for M in args.agents:
+            for batch_min, observer in ((BATCH_MIN, False), (10**9, False), (BATCH_MIN, True)):
+                r = ticks(M, args.ticks, batch_min=batch_min, observer=observer)
+                out["ticks"].append(r)
+                print(f"| {M} | {'yes' if batch_min <= M else 'no'} | {'yes' if observer else 'no'} | "
+                      f"{r['tick_ms']['p50']:.2f} | {r['tick_ms']['p99']:.2f} | {r['per_agent_us_p50']:.1f} |",
+                      flush=True)
+    out["load_after"] = os.getloadavg()
+    path = write_result(args.out, "coordinator_ticks_startup" if args.startup_only else "coordinator_ticks", out)
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
