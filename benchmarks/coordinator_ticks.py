@@ -139,7 +139,8 @@ def main() -> int:
     args = ap.parse_args()
     import coordinator
 
-    out: dict = {"cpu": cpu_model(), "cpus": os.cpu_count(), "date": time.strftime("%Y-%m-%d %H:%M"), "code": str(Path(coordinator.__file__).resolve().parents[1]),
+    out: dict = {"cpu": cpu_model(), "cpus": os.cpu_count(), "date": time.strftime("%Y-%m-%d %H:%M"),
+                 "code": str(Path(coordinator.__file__).resolve().parents[1]),
                  "load_before": os.getloadavg(), "startup": [], "ticks": []}
     for M in args.startup:
         r = startup(M)
