@@ -139,12 +139,15 @@ class Membership:
             self.prepare_next()
 
     def prepare_next(self) -> bool:
-        """Prepare the next agent not yet prepared nor joined; False when there is none."""
+        """Prepare the next agent not yet prepared nor joined (governor, MPC, fallback law); False when there is
+        none."""
         while self._unprepared:
-            s = self.served[self._unprepared.pop()]
+            aid = self._unprepared.pop()
+            s = self.served[aid]
             if s.joined is None and s.failed is None:
                 try:
                     s.ctrl.prepare()
+                    self._law(aid)  # its fallback law (and certificate), sent at the join
                 except Exception:  # noqa: BLE001, S110 - the join solves again and reports the failure as an event
                     pass
                 return True

@@ -16,7 +16,11 @@ solved from the agent's join state (the same reference the first coordinator had
 by the agent's step, the MPC warm-started from the plan the agent holds. The process driver
 (:meth:`CoordinatorNode.run`) handles everything waiting in its inbox at once and serves only
 each agent's newest observation (older ones are ``superseded``), so a coordinator that was frozen
-resumes from the agents' present, not from its backlog.
+resumes from the agents' present, not from its backlog. Those are served as one *tick*
+(:mod:`coordinator.serving`): scheduled longest-unserved first, deferred or dropped as late under overload
+(:mod:`coordinator.ticks`), solved together where they share a linear design (:mod:`coordinator.batching`),
+reported in one telemetry message. The joins of a turn take at most ``join_budget_s``; the others wait for
+the next turn, and idle time prepares the next agents' governors ahead of their joins.
 
 Every input is checked before use (:mod:`cmda.wire.validate`): a payload is bounded in size before
 it is decoded, an observation must have the scenario's shapes and finite numbers, and its step
@@ -36,8 +40,7 @@ one with no identity of the run, is reported as a warning.
 Drivers, as for the agent: :meth:`CoordinatorNode.run` blocks on the inbox (a process over
 Zenoh), :meth:`CoordinatorNode.poll` handles what the inbox holds and returns (the in-process
 scheduler). Transport callbacks only enqueue. The clock only decides the emulated links'
-time base (:meth:`cmda.node.clock.Clock.link_sender`): the coordinator answers each
-observation as it comes.
+time base (:meth:`cmda.node.clock.Clock.link_sender`) and, in real time, the observations' deadlines.
 """
 
 from __future__ import annotations
