@@ -83,17 +83,18 @@ def _fleet_nodes(M: int, *, batch_min: int | None = None, observer: bool = False
         batch = []
         while not coord.inbox.empty():
             batch.append(coord.inbox.get_nowait())
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         coord._turn(batch)
-        dt = time.perf_counter() - t
+        dt, dc = time.perf_counter() - t, time.process_time() - c
         bus.pump()
-        return dt
+        return dt, dc
 
     return coord, ids, x, got, observe, turn, t0, t_built
 
 
 def startup(M: int) -> dict:
     coord, ids, x, got, observe, turn, t0, t_built = _fleet_nodes(M, prepare_budget=None if M <= 20 else 10.0)
+    c0 = time.process_time()
     observe(0)
     first = None
     turns = 0
@@ -105,7 +106,8 @@ def startup(M: int) -> dict:
         if not coord.inbox.qsize() and len(got) < M and not getattr(coord, "_backlog", None):
             break  # nothing left to do (an old coordinator serves everything in its first turn)
     t_all = time.perf_counter() - t0
-    return {"agents": M, "built_s": round(t_built - t0, 3), "first_command_s": round(first or float("nan"), 3),
+    return {"agents": M, "cpu_s_after_build": round(time.process_time() - c0, 3), "built_s": round(t_built - t0, 3),
+            "first_command_s": round(first or float("nan"), 3),
             "all_joined_s": round(t_all, 3), "joined": len(got), "turns": turns}
 
 
@@ -114,19 +116,52 @@ def ticks(M: int, n: int, *, batch_min: int, observer: bool) -> dict:
     coord.join_budget_s = 1e9  # the join turn is not measured
     observe(0)
     turn()
-    times = []
+    times, cpu = [], []
     for step in range(1, n + 1):
         for aid in ids:
             x[aid] = got[aid].x_plan[1]
         observe(step)
-        times.append(turn() * 1e3)
-    t = np.asarray(times)
+        dt, dc = turn()
+        times.append(dt * 1e3)
+        cpu.append(dc * 1e3)
+    t, tc = np.asarray(times), np.asarray(cpu)
     solve = [v for s in coord.served.values() for v in list(s.solve_ms)[1:]]
     return {"agents": M, "batch_min": batch_min, "observer": observer, "ticks": n,
             "tick_ms": {"p50": float(np.percentile(t, 50)), "p99": float(np.percentile(t, 99)), "max": float(t.max())},
+            "tick_cpu_ms": {"p50": float(np.percentile(tc, 50)), "p99": float(np.percentile(tc, 99))},
             "per_agent_us_p50": float(np.percentile(t, 50)) * 1e3 / M,
+            "per_agent_cpu_us_p50": float(np.percentile(tc, 50)) * 1e3 / M,
             "solve_share_ms_p50": float(np.percentile(solve, 50)) if solve else None,
             "batched": coord.batcher.batched, "cpu_s": time.process_time()}
+
+
+def crossover(sizes: list[int], repeat: int = 5, number: int = 20) -> list[dict]:
+    """The batched solve against per-agent DAQP, the solves alone (what ``BATCH_MIN`` is chosen from): best of
+    ``repeat`` x ``number`` solves of ``M`` agents of one design from one state, µs per agent."""
+    import timeit
+
+    from cmda.scenario.load import load_experiment
+    from coordinator.batching import BatchSolver, Job
+    from coordinator.controller import controllers
+    from coordinator.design import design_all
+
+    exp = load_experiment(str(fleet_scenario(max(sizes))))
+    designs = design_all(exp)
+    out = []
+    for M in sizes:
+        sub = dict(list(designs.items())[:M])
+        ctrl = controllers(sub)
+        joined = {a: ctrl[a].join(np.asarray(d.agent.x0, float)) for a, d in sub.items()}
+        x = {a: np.asarray(d.agent.x0, float) * 1.01 for a, d in sub.items()}
+        solver = BatchSolver(2)
+        jobs = [Job(a, ctrl[a], joined[a], 5, x[a], np.zeros(1), None) for a in sub]
+        tb = min(timeit.repeat(lambda: solver.solve(jobs), number=number, repeat=repeat)) / number
+        tp = min(timeit.repeat(lambda: [ctrl[a].command(joined[a], 5, x[a], np.zeros(1), None) for a in sub],
+                               number=number, repeat=repeat)) / number
+        out.append({"agents": M, "batched_us_per_agent": tb / M * 1e6, "daqp_us_per_agent": tp / M * 1e6})
+        print(f"crossover M={M}: batched {tb / M * 1e6:.1f} us/agent, per-agent DAQP {tp / M * 1e6:.1f} us/agent",
+              flush=True)
+    return out
 
 
 def main() -> int:
@@ -135,6 +170,8 @@ def main() -> int:
     ap.add_argument("--startup", type=int, nargs="+", default=[100, 1000], help="fleet sizes of the start-up runs")
     ap.add_argument("--ticks", type=int, default=50)
     ap.add_argument("--startup-only", action="store_true")
+    ap.add_argument("--crossover", type=int, nargs="*", default=[2, 4, 8, 16, 32],
+                    help="fleet sizes of the batched-vs-per-agent solve comparison")
     add_out_argument(ap)
     args = ap.parse_args()
     import coordinator
@@ -148,15 +185,17 @@ def main() -> int:
         print(f"start-up M={M}: built {r['built_s']} s, first command {r['first_command_s']} s, "
               f"all {r['joined']} joined {r['all_joined_s']} s", flush=True)
     if not args.startup_only:
+        out["crossover"] = crossover(args.crossover) if args.crossover else []
         from coordinator.batching import BATCH_MIN
 
-        print("| M | batched | observer | tick p50 ms | tick p99 ms | per agent us (p50) |")
+        print("| M | batched | observer | tick p50 ms | tick p99 ms | tick CPU p50 ms | CPU per agent us (p50) |")
         for M in args.agents:
             for batch_min, observer in ((BATCH_MIN, False), (10**9, False), (BATCH_MIN, True)):
                 r = ticks(M, args.ticks, batch_min=batch_min, observer=observer)
                 out["ticks"].append(r)
                 print(f"| {M} | {'yes' if batch_min <= M else 'no'} | {'yes' if observer else 'no'} | "
-                      f"{r['tick_ms']['p50']:.2f} | {r['tick_ms']['p99']:.2f} | {r['per_agent_us_p50']:.1f} |",
+                      f"{r['tick_ms']['p50']:.2f} | {r['tick_ms']['p99']:.2f} | {r['tick_cpu_ms']['p50']:.2f} | "
+                      f"{r['per_agent_cpu_us_p50']:.1f} |",
                       flush=True)
     out["load_after"] = os.getloadavg()
     path = write_result(args.out, "coordinator_ticks_startup" if args.startup_only else "coordinator_ticks", out)

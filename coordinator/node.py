@@ -101,6 +101,7 @@ class CoordinatorNode(Membership, Serving, NodeBase):
         self.shapes = {aid: validate.Shapes(d.agent.model.d, d.agent.model.m, d.agent.mpc.horizon)
                        for aid, d in self.designs.items()}
         self.downlinks: dict[str, LinkSender] = {}
+        self._from_agents = 0  # messages enqueued from agents (observations, statuses, liveliness)
         for aid, link in (downlinks or {}).items():
             k = keys.cmd(run_id, aid)
             self.downlinks[aid] = self.clock.link_sender(link, lambda data, k=k: self.tr.publish(k, data), self.header)
@@ -122,14 +123,18 @@ class CoordinatorNode(Membership, Serving, NodeBase):
         transport.declare_token(keys.coordinator_token(run_id, self.incarnation))
 
     def agent_waiting(self) -> bool:
-        """Does the inbox hold anything from an agent (not only session link events)?"""
-        with self.inbox.mutex:
-            return any(not k.startswith(LINK) for k, _ in self.inbox.queue)
+        """Has anything come from an agent (not only session link events)? Asked before serving starts."""
+        return self._from_agents > 0
+
+    def enqueue(self, key: str, payload: bytes) -> None:  # the transport's thread
+        self._from_agents += 1
+        self.inbox.put((key, payload))
 
     def _on_session(self, zid: str, identity: str | None, up: bool) -> None:  # the transport's thread
         self.inbox.put((LINK + zid, (b"1" if up else b"0") + (identity or "").encode()))
 
     def _on_agent_alive(self, key: str, alive: bool) -> None:
+        self._from_agents += 1
         self.inbox.put((ALIVE + keys.last_chunk(key), b"1" if alive else b"0"))
 
     def event(self, level: str, text: str) -> None:

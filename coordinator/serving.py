@@ -70,6 +70,7 @@ class Serving:
         self.join_budget_s = JOIN_BUDGET_S
         self._unprepared = list(reversed(self.served))  # prepared ahead of their join, in the scenario's order
         self._wall = time.time
+        self._k_cmd: dict[str, str] = {}  # agent -> its command key
         self.ticks = 0
         self._served_n = 0  # agent-steps served: the order of service (the scheduler's round robin)
         self.overloaded_ticks = 0
@@ -150,7 +151,10 @@ class Serving:
         data = codec.encode(cmd)
         link = self.downlinks.get(aid)
         if link is None:
-            self.tr.publish(keys.cmd(self.run_id, aid), data)
+            k = self._k_cmd.get(aid)
+            if k is None:
+                k = self._k_cmd[aid] = keys.cmd(self.run_id, aid)
+            self.tr.publish(k, data)
         else:
             at = self.clock.tick_at(step)  # lockstep: sent when the observation (or its virtual arrival) is in
             if link.send(data, step, at if r.arrival is None else max(at, r.arrival)):

@@ -29,7 +29,9 @@ class NodeBase:
         self.decode_errors = 0  # every dropped message
         self.rejected: dict[str, int] = {}  # dropped messages per reason
         self.events: list[dict[str, Any]] = []
-        self.inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
+        # SimpleQueue (C): a put/get handoff between the transport's thread and the node's costs a quarter of
+        # queue.Queue's (43 vs 160 us measured here at load 9, benchmarks/roundtrip.py, issue #22)
+        self.inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
         self._monotonic = monotonic
         self._reported: dict[str, tuple[float, int]] = {}  # reason -> (when last reported, count then)
 
