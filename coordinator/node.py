@@ -75,6 +75,7 @@ ROLE = keys.COORDINATOR
 ALIVE = "__alive__/"  # inbox marker: an agent's liveliness token appeared (b"1") or disappeared (b"0")
 LINK = "__link__/"    # inbox marker: a remote session connected (b"1<zid> <identity>") or left (b"0...")
 SLACK_S = 1.0         # realtime: seconds of network delay and jitter allowed in an observation's step window
+HOUSEKEEPING_S = 0.05  # the process driver applies the membership timeouts (and streams the record) this often
 REPORT_WAIT_S = 2.0   # an agent met mid-run is joined from its report (AgentStatus, sent at least every second
 #                       while it is lost); only after this long without one from its current state
 
@@ -316,23 +317,26 @@ class CoordinatorNode(Membership, Serving, NodeBase):
         observations are handled in order; of each agent's observations only the newest is served (the
         older ones are counted as ``superseded``): after a stall the coordinator answers where the agents
         are now, not where they were."""
+        kept = 0.0
         while not self.done and not (stop is not None and stop.is_set()):
             try:
-                batch = [self.inbox.get(timeout=0.0 if self._backlog else wake)]
+                batch = [self.inbox.get(timeout=0.0 if self._backlog or self._unprepared else wake)]
             except queue.Empty:
                 if self._backlog:
                     batch = []  # joins waiting from the last turn
                 else:
                     self.prepare_next()  # idle: the next agent's governor and MPC ahead of its join
-                    self.housekeeping()
-                    continue
-            while True:
-                try:
-                    batch.append(self.inbox.get_nowait())
-                except queue.Empty:
-                    break
-            self._turn(batch)
-            self.housekeeping()
+                    batch = None
+            if batch is not None:
+                while True:
+                    try:
+                        batch.append(self.inbox.get_nowait())
+                    except queue.Empty:
+                        break
+                self._turn(batch)
+            if self._monotonic() - kept >= HOUSEKEEPING_S:  # timeouts are seconds: not after every turn of M agents
+                self.housekeeping()
+                kept = self._monotonic()
 
     def _turn(self, batch: list[tuple[str, bytes]]) -> None:
         newest: dict[str, object] = {}
