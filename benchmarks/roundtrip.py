@@ -12,8 +12,9 @@ with the payload sizes of wing-rock (an encoded ``Observation``, d = 2, m = 1, a
   around it: builds and encodes an ``Observation``, publishes it, its callback enqueues the reply and its
   thread takes it from the queue and accepts it (:func:`cmda.wire.validate.accept`).
 
-``--profile DIR`` also writes cProfile statistics of both cmda processes (``coordinator.pstats``,
-``agent.pstats``) for a separate run of ``--profile-n`` round trips.
+``PYTHONPATH`` at another checkout (run from its folder) measures that checkout's coordinator and inbox (the
+"before" of docs/performance.md). ``--profile DIR`` also writes cProfile statistics of both cmda processes
+(``coordinator.pstats``, ``agent.pstats``) for a separate run of ``--profile-n`` round trips.
 
     flock /tmp/cmda-heavy.lock .venv/bin/python benchmarks/roundtrip.py [--blocks 6 --per-block 500] [--out DIR]
 
@@ -24,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import queue
 import statistics
 import subprocess
 import sys
@@ -94,7 +94,12 @@ def serve_cmda(listen: str, profile: str | None) -> None:
     def stub(jobs):  # the solve stubbed out: the benchmark is the loop around it
         return [CommandPlan(j.step, fixed, j.joined.ref.x_at(j.step), j.joined.ref.u_at(j.step)) for j in jobs]
 
-    node.batcher.solve = stub
+    if hasattr(node, "batcher"):
+        node.batcher.solve = stub
+    else:  # a coordinator before issue #22 (``PYTHONPATH`` at an older checkout): its per-agent solve stubbed
+        for s in node.served.values():
+            s.ctrl.command = lambda joined, step, x, u_a, previous: CommandPlan(step, fixed, joined.ref.x_at(step),
+                                                                                 joined.ref.u_at(step))
     stop = threading.Event()
     threading.Thread(target=lambda: (sys.stdin.read(), stop.set()), daemon=True).start()
     print("ready", flush=True)
@@ -130,7 +135,9 @@ def ask(kind: str, connect: str, blocks: int, per_block: int, profile: str | Non
             if not got.wait(5.0):
                 raise TimeoutError("no answer")
     else:
-        inbox: queue.Queue = queue.Queue()
+        from cmda.node.base import NodeBase
+
+        inbox = NodeBase(RUN, AID).inbox  # the inbox a node of this checkout has (cmda.node.base)
         tr.subscribe(keys.cmd(RUN, AID), lambda k, p: inbox.put((k, p)))
         x, z1 = np.array([0.1, -0.2]), np.zeros(1)
         seq = [0]
