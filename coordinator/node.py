@@ -368,7 +368,11 @@ class CoordinatorNode(Membership, Serving, NodeBase):
         waiting, self._backlog = self._backlog, {}
         try:
             for aid, (obs, arrival) in waiting.items():  # joins left over from the last turn, unless superseded
-                if aid not in newest:
+                if aid in newest:
+                    continue
+                if self._join_spent > self.join_budget_s:
+                    self._backlog[aid] = (obs, arrival)  # still waiting (not handled again: O(M) a turn)
+                else:
                     self.safely(self._on_observation, aid, self.served[aid], obs, arrival)
             for aid, msg in newest.items():
                 self.safely(self._use, aid, self.served[aid], msg)
