@@ -33,7 +33,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+sys.path.append(str(ROOT))  # after PYTHONPATH: --before runs another checkout's cmda
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 RUN = "bench-rt"
@@ -70,7 +70,7 @@ def serve_raw(listen: str) -> None:
     k_cmd = keys.cmd(RUN, AID)
     pub = tr._publisher(k_cmd)
     tr.subscribe(keys.obs(RUN, AID), lambda k, p: pub.put(cmd))
-    print("ready", flush=True)
+    print("ready", ROOT, flush=True)
     sys.stdin.read()  # until the driver closes our stdin
     tr.close()
 
@@ -102,7 +102,9 @@ def serve_cmda(listen: str, profile: str | None) -> None:
                                                                                  joined.ref.u_at(step))
     stop = threading.Event()
     threading.Thread(target=lambda: (sys.stdin.read(), stop.set()), daemon=True).start()
-    print("ready", flush=True)
+    import coordinator
+
+    print("ready", Path(coordinator.__file__).resolve().parents[1], flush=True)
     if profile:
         import cProfile
 
@@ -190,7 +192,9 @@ def ask(kind: str, connect: str, blocks: int, per_block: int, profile: str | Non
 
 # --------------------------------------------------------------------------- the driver
 
-def _pair(kind: str, blocks: int, per_block: int, profile_dir: Path | None = None) -> list[list[float]]:
+def _pair(kind: str, blocks: int, per_block: int, profile_dir: Path | None = None,
+          checkout: Path | None = None) -> list[list[float]]:
+    """One pair of processes; ``checkout``: run both with that checkout's cmda (PYTHONPATH, from its folder)."""
     from cmda.transport.base import free_port
 
     ep = f"tcp/127.0.0.1:{free_port()}"
@@ -199,12 +203,20 @@ def _pair(kind: str, blocks: int, per_block: int, profile_dir: Path | None = Non
     if profile_dir is not None:
         prof_b = ["--profile-file", str(profile_dir / "coordinator.pstats")]
         prof_a = ["--profile-file", str(profile_dir / "agent.pstats")]
+    env, cwd = None, None
+    if checkout is not None:
+        env, cwd = {**os.environ, "PYTHONPATH": str(checkout)}, str(checkout)
     b = subprocess.Popen([*me, "--role", f"serve-{kind}", "--endpoint", ep, *prof_b], stdin=subprocess.PIPE,
-                         stdout=subprocess.PIPE, text=True)
+                         stdout=subprocess.PIPE, text=True, env=env, cwd=cwd)
     try:
-        assert b.stdout is not None and b.stdout.readline().strip() == "ready"
+        assert b.stdout is not None
+        ready = b.stdout.readline().split()
+        assert ready[:1] == ["ready"], ready
+        if checkout is not None and kind == "cmda":
+            assert ready[1] == str(checkout), f"expected the code of {checkout}, got {ready[1]}"
         a = subprocess.run([*me, "--role", f"ask-{kind}", "--endpoint", ep, "--blocks", str(blocks),
-                            "--per-block", str(per_block), *prof_a], capture_output=True, text=True, timeout=600)
+                            "--per-block", str(per_block), *prof_a], capture_output=True, text=True, timeout=600,
+                           env=env, cwd=cwd)
         if a.returncode != 0:
             raise RuntimeError(a.stderr[-2000:])
     finally:
@@ -224,6 +236,9 @@ def main() -> int:
     ap.add_argument("--profile", type=Path, metavar="DIR", help="also profile both cmda processes into DIR")
     ap.add_argument("--profile-n", type=int, default=2000)
     ap.add_argument("--profile-file")
+    ap.add_argument("--before", type=Path, metavar="DIR",
+                    help="also measure the cmda round trip of the checkout in DIR, interleaved "
+                         "(git archive C | tar -x -C DIR)")
     from _out import add_out_argument, write_result
 
     add_out_argument(ap)
@@ -238,7 +253,10 @@ def main() -> int:
         ask(args.role[4:], args.endpoint, args.blocks, args.per_block, args.profile_file)
         return 0
     res: dict[str, list[float]] = {"raw": [], "cmda": []}
+    if args.before is not None:
+        res["cmda_before"] = []
     block_ratios: list[float] = []
+    before_ratios: list[float] = []
     load0 = os.getloadavg()
     for _ in range(args.rounds):
         raw = _pair("raw", args.blocks, args.per_block)
@@ -246,6 +264,10 @@ def main() -> int:
         res["raw"] += [v for blk in raw for v in blk]
         res["cmda"] += [v for blk in cm for v in blk]
         block_ratios += [statistics.median(c) / statistics.median(r) for r, c in zip(raw, cm)]
+        if args.before is not None:
+            old = _pair("cmda", args.blocks, args.per_block, checkout=args.before.resolve())
+            res["cmda_before"] += [v for blk in old for v in blk]
+            before_ratios += [statistics.median(c) / statistics.median(r) for r, c in zip(raw, old)]
     out = {"date": time.strftime("%Y-%m-%d %H:%M"), "cpus": os.cpu_count(), "load_before": load0,
            "load_after": os.getloadavg(), "payload_bytes": [len(p) for p in _payloads()],
            "blocks": args.blocks * args.rounds, "per_block": args.per_block}
@@ -253,9 +275,16 @@ def main() -> int:
         out[k] = {"p50_ms": statistics.median(v), "p90_ms": _pct(v, 0.9), "p99_ms": _pct(v, 0.99), "n": len(v)}
     out["ratio_p50"] = out["cmda"]["p50_ms"] / out["raw"]["p50_ms"]
     out["ratio_block_medians"] = statistics.median(block_ratios)
+    if args.before is not None:
+        out["before"] = str(args.before)
+        out["ratio_p50_before"] = out["cmda_before"]["p50_ms"] / out["raw"]["p50_ms"]
+        out["ratio_block_medians_before"] = statistics.median(before_ratios)
     print(f"raw zenoh ping-pong: p50 {out['raw']['p50_ms']:.3f} ms, p99 {out['raw']['p99_ms']:.3f} ms")
     print(f"cmda round trip (solve stubbed): p50 {out['cmda']['p50_ms']:.3f} ms, p99 {out['cmda']['p99_ms']:.3f} ms")
     print(f"ratio of medians {out['ratio_p50']:.2f}, median of block ratios {out['ratio_block_medians']:.2f}")
+    if args.before is not None:
+        print(f"before ({args.before}): p50 {out['cmda_before']['p50_ms']:.3f} ms, ratio of medians "
+              f"{out['ratio_p50_before']:.2f}, median of block ratios {out['ratio_block_medians_before']:.2f}")
     if args.profile is not None:
         args.profile.mkdir(parents=True, exist_ok=True)
         _pair("cmda", 1, args.profile_n, args.profile)
