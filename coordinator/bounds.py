@@ -20,12 +20,20 @@ These are estimates, not certified upper bounds (that would need interval arithm
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 
-from cmda.models import Box, Model, refined
+from cmda.models import Box, Model, refined, rk4
+
+# compile(name, functions) -> the same functions (same signatures) as generated C loaded with casadi.external
+# (cmda.harness.assumptions passes coordinator.mpc.codegen.compile_externals), or None without a compiler:
+# then CasADi's VM runs the unrolled integration (on the VM, faster than the folded one: 79 vs 108 s CPU for
+# the CSTR's check, benchmarks/check_time.py)
+Compile = Callable[[str, list[Any]], "list[Any] | None"]
 
 IMPLAUSIBLE = 1e12     # a bound above this is unknown: an integrator blowing up, not a property of the model
 REFINE_CHANGE = 0.10   # a grid maximum that moves more than this under refinement has not converged
@@ -59,6 +67,11 @@ def _inside(box: Box) -> Box:
     return Box(box.lo + pad, box.hi - pad)
 
 
+def _mapped(fn: Any, P: int) -> Any:
+    """``fn`` over ``P`` points, on every CPU (CasADi's thread map; the functions are pure)."""
+    return fn.map(P, "thread", os.cpu_count() or 1) if P >= 64 else fn.map(P)
+
+
 def _evaluate(fn: Any, pts: np.ndarray, us: np.ndarray) -> np.ndarray:
     """``fn(x, u)`` (first output) at every pair: shape ``(n_u, n_x, rows, cols)``."""
     P = pts.shape[0]
@@ -72,27 +85,92 @@ def _evaluate(fn: Any, pts: np.ndarray, us: np.ndarray) -> np.ndarray:
     return np.stack(out)
 
 
+def _symbolic(model: Model) -> tuple[Any, Any, Any]:
+    """``(x, u, F(x, u))`` symbolic. A sampled ODE model's RK4 is one substep folded ``substeps`` times
+    (``casadi.Function.fold``): the same arithmetic as the unrolled map, but its derivatives and
+    generated C stay the size of one substep (the 256-substep CSTR reference unrolled is 150k
+    instructions for ``dg``)."""
+    import casadi as ca
+
+    if model.ode is None:
+        x, u = ca.SX.sym("x", model.d), ca.SX.sym("u", model.m)
+        return x, u, model.F(x, u)
+    n = model.substeps or 1
+    xs, us = ca.SX.sym("x", model.d), ca.SX.sym("u", model.m)
+    step = ca.Function("rk4_substep", [xs, us], [rk4(model.ode, xs, us, model.dt / n, 1)])
+    x, u = ca.MX.sym("x", model.d), ca.MX.sym("u", model.m)
+    return x, u, step.fold(n)(x, ca.repmat(u, 1, n))
+
+
+def folded(model: Model, substeps: int) -> Model:
+    """``refined(model, substeps)`` without unrolling: ``F`` is one RK4 substep folded (see :func:`_symbolic`)."""
+    import casadi as ca
+
+    base = refined(model, 1)
+    x, u, F = _symbolic(replace(base, substeps=substeps))
+    return replace(base, kind=model.kind, substeps=substeps,
+                   F=ca.Function("F", [x, u], [F], ["x", "u"], ["x_next"]),
+                   dFdu=ca.Function("dFdu", [x, u], [ca.jacobian(F, u)]))
+
+
+class _Substeps:
+    """``F_n(x, u)`` of a sampled ODE model at many points: ``n`` calls of one RK4 substep mapped over the
+    points (compiled once for every ``n``: the reference search doubles ``n`` up to thousands)."""
+
+    def __init__(self, model: Model, compile: Compile | None = None):
+        import casadi as ca
+
+        x, u, h = ca.SX.sym("x", model.d), ca.SX.sym("u", model.m), ca.SX.sym("h")
+        f = ca.Function("cmda_bound_substep", [x, u, h], [rk4(model.ode, x, u, h, 1)])
+        got = compile("cmda_bounds_substep", [f]) if compile is not None else None
+        self.f = got[0] if got is not None else f
+        self.dt = model.dt
+        self._maps: dict[int, Any] = {}
+
+    def evaluate(self, n: int, pts: np.ndarray, us: np.ndarray) -> np.ndarray:
+        """As :func:`_evaluate` of the ``n``-substep map: shape ``(n_u, n_x, d, 1)``."""
+        P, nu = pts.shape[0], us.shape[0]
+        x = np.tile(pts.T, (1, nu))              # every (u, x) pair in one batch: u-major
+        uu = np.repeat(us.T, P, axis=1)
+        fm = self._maps.get(P * nu) or self._maps.setdefault(P * nu, _mapped(self.f, P * nu))
+        h = self.dt / n
+        with np.errstate(all="ignore"):
+            for _ in range(n):
+                x = np.asarray(fm(x, uu, h), float)
+        return x.T.reshape(nu, P, -1)[:, :, :, None]
+
+
 class _Metrics:
     """Metrics of a map at points ``z = (x, u, h)`` (rows), vectorised with CasADi:
     0 ``||dF/du||_2``, 1 ``||dF/dx||_2``, 2 ``||dg/dx||_2``, 3 ``||F(x, u + h) - F(x, u)||_inf``.
     A point where anything is non-finite gives ``inf``."""
 
-    def __init__(self, model: Model):
+    def __init__(self, model: Model, compile: Compile | None = None):
         import casadi as ca
 
-        x = ca.SX.sym("x", model.d)
-        u = ca.SX.sym("u", model.m)
-        F = model.F(x, u)
-        g = ca.jacobian(F, u)
         self.model = model
-        self.fns = [ca.Function("g", [x, u], [g]), ca.Function("Jx", [x, u], [ca.jacobian(F, x)]),
-                    ca.Function("dg", [x, u], [ca.jacobian(ca.vec(g), x)]), model.F]
+        fns = compile("cmda_bounds", self._functions(*_symbolic(model))) if compile is not None else None
+        if fns is None:  # CasADi's VM: on the unrolled integration
+            x, u = ca.SX.sym("x", model.d), ca.SX.sym("u", model.m)
+            unrolled = refined(model, model.substeps) if model.ode is not None and model.substeps else model
+            fns = self._functions(x, u, unrolled.F(x, u))
+        self.fns = fns
         self._maps: dict[tuple[int, int], Any] = {}
+
+    @staticmethod
+    def _functions(x: Any, u: Any, F: Any) -> list[Any]:
+        import casadi as ca
+
+        g = ca.jacobian(F, u)
+        return [ca.Function("cmda_bound_g", [x, u], [ca.densify(g)]),
+                ca.Function("cmda_bound_Jx", [x, u], [ca.densify(ca.jacobian(F, x))]),
+                ca.Function("cmda_bound_dg", [x, u], [ca.densify(ca.jacobian(ca.vec(g), x))]),
+                ca.Function("cmda_bound_F", [x, u], [ca.densify(F)])]
 
     def _call(self, k: int, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         P = x.shape[0]
         if (k, P) not in self._maps:
-            self._maps[(k, P)] = self.fns[k] if P == 1 else self.fns[k].map(P)
+            self._maps[(k, P)] = self.fns[k] if P == 1 else _mapped(self.fns[k], P)
         v = np.asarray(self._maps[(k, P)](x.T, u.T), float)
         return v.reshape(v.shape[0], P, -1).transpose(1, 0, 2)
 
@@ -104,31 +182,36 @@ class _Metrics:
                 J = self._call(k, x, u)
                 fin = np.isfinite(J).all(axis=(1, 2))
                 return np.where(fin, np.linalg.norm(np.where(np.isfinite(J), J, 0.0), ord=2, axis=(1, 2)), np.inf)
-            dl = np.abs(self._call(3, x, u + h) - self._call(3, x, u))[:, :, 0]
+            # F at each distinct (x, v), v in {u, u + h}: on a grid, u + h repeats (x 9 x 9: 25 of 162 values)
+            pairs, inv = np.unique(np.vstack([np.hstack([x, u + h]), np.hstack([x, u])]), axis=0, return_inverse=True)
+            Fv = self._call(3, pairs[:, :d], pairs[:, d:])[np.ravel(inv)]
+            dl = np.abs(Fv[:len(x)] - Fv[len(x):])[:, :, 0]
             fin = np.isfinite(dl).all(axis=1)
             return np.where(fin, np.max(np.where(np.isfinite(dl), dl, 0.0), axis=1), np.inf)
 
 
 def reference_model(model: Model, X: Box, U: Box, *, tol: float = 1e-8, max_substeps: int = 4096,
-                    per_axis: int = 21) -> tuple[Model | None, dict[str, Any]]:
+                    per_axis: int = 21, compile: Compile | None = None,
+                    substeps: _Substeps | None = None) -> tuple[Model | None, dict[str, Any]]:
     """An integration of the model's ODE accurate on all of ``X x U`` (RK4 substeps doubled until
     ``max |F_n - F_2n| <= tol max(1, max|F|)`` on a grid). A discrete map is its own reference."""
     if model.ode is None:
         return model, {"n_ref": None, "reason": "discrete map, no integration"}
     pts = _grid(_inside(X), per_axis)
     us = _grid(U, 5)
+    integ = substeps or _Substeps(model, compile)
     n = model.substeps or 1
     prev: tuple[int, np.ndarray] | None = None
     history: dict[int, float] = {}
     while n <= max_substeps:
-        Fn = _evaluate(refined(model, n).F, pts, us)
+        Fn = integ.evaluate(n, pts, us)
         if prev is not None:
             with np.errstate(invalid="ignore"):
                 dF = np.abs(Fn - prev[1])
             diff = float(np.max(np.where(np.isfinite(dF), dF, np.inf)))
             history[prev[0]] = diff
             if diff <= tol * max(1.0, float(np.max(np.abs(np.nan_to_num(Fn))))):
-                return refined(model, prev[0]), {"n_ref": prev[0], "max|F_n - F_2n|": history}
+                return folded(model, prev[0]), {"n_ref": prev[0], "max|F_n - F_2n|": history}
         prev = (n, Fn)
         n *= 2
     return None, {"n_ref": None, "max|F_n - F_2n|": history, "reason": f"not converged up to {max_substeps} substeps"}
@@ -190,8 +273,10 @@ def _fmt_box(pts: np.ndarray) -> str:
     return "[" + ", ".join(f"{a:.3g}..{b:.3g}" for a, b in zip(lo, hi)) + "]"
 
 
-def model_bounds(model: Model, X: Box, U: Box, h_bound: float, *, per_axis: int = 21) -> dict[str, Any]:
-    """``delta_g``, ``L_f``, ``L_g``, ``w_max`` (with ``|h_i| <= h_bound``) and ``model_error`` over ``X x U``."""
+def model_bounds(model: Model, X: Box, U: Box, h_bound: float, *, per_axis: int = 21,
+                 compile: Compile | None = None) -> dict[str, Any]:
+    """``delta_g``, ``L_f``, ``L_g``, ``w_max`` (with ``|h_i| <= h_bound``) and ``model_error`` over ``X x U``;
+    ``compile``: how to make the metric functions fast (see :data:`Compile`), else CasADi's VM."""
     if model.B is not None and model.A is not None:
         A, B = model.A, model.B
         nA, nB = float(np.linalg.norm(A, 2)), float(np.linalg.norm(B, 2))
@@ -202,7 +287,8 @@ def model_bounds(model: Model, X: Box, U: Box, h_bound: float, *, per_axis: int 
                 "w_max": Bound(wm, "exact", f"||B||_inf h_max = {wm:.4g}"),
                 "model_error": Bound(0.0, "exact", "linear map, no integration")}
     out: dict[str, Any] = {}
-    ref, info = reference_model(model, X, U, per_axis=per_axis)
+    integ = _Substeps(model, compile) if model.ode is not None else None
+    ref, info = reference_model(model, X, U, per_axis=per_axis, substeps=integ)
     out["reference"] = info
     if ref is None:
         for k in ("delta_g", "L_f", "L_g", "w_max", "model_error"):
@@ -218,7 +304,7 @@ def model_bounds(model: Model, X: Box, U: Box, h_bound: float, *, per_axis: int 
              "L_f": (1, {**h0, **{d + i: float(u0[i]) for i in range(m)}}, "max ||dF/dx(x, u0)|| over X"),
              "L_g": (2, h0, "max ||dg/dx|| over X x U"),
              "w_max": (3, {}, "max ||F(x, u + h) - F(x, u)||_inf over X x U x |h| <= h_max")}
-    met = _Metrics(ref)
+    met = _Metrics(ref, compile)
     coarse = [per_axis] * d + [5] * (2 * m)
     fine = [2 * per_axis - 1] * d + [9] * (2 * m)
     for key, (k, fixed, what) in specs.items():
@@ -229,7 +315,7 @@ def model_bounds(model: Model, X: Box, U: Box, h_bound: float, *, per_axis: int 
     pts = _grid(Xi, 2 * per_axis - 1)
     us = _grid(U, 5)
     with np.errstate(invalid="ignore"):
-        err = np.max(np.abs(_evaluate(model.F, pts, us) - _evaluate(ref.F, pts, us)), axis=(-2, -1))
+        err = np.max(np.abs(_evaluate(model.F, pts, us) - integ.evaluate(info["n_ref"], pts, us)), axis=(-2, -1))
     err = np.where(np.isfinite(err), err, np.inf)
     bad = pts[np.any(err > 1e-6, axis=0)]
     emax = float(err.max())

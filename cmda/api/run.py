@@ -92,10 +92,15 @@ class Check:
 
 
 def check(experiment: Experiment) -> Check:
-    """Which of the paper's assumptions hold for ``experiment`` (the rows of ``cmda check``)."""
-    from cmda.harness import assumptions
+    """Which of the paper's assumptions hold for ``experiment`` (the rows of ``cmda check``); like ``cmda check``
+    it then builds what ``cmda run`` builds, and a scenario that would not build raises :class:`RunError`
+    (``exit_status`` 2) with the line ``cmda check`` prints."""
+    from cmda.harness import assumptions, build
 
-    rows = assumptions.report(experiment.resolved)
+    try:
+        rows = build.check(experiment.resolved)
+    except build.BuildError as exc:
+        raise RunError(str(exc), exit_status=2) from None
     return Check(tuple(CheckRow(r.agent, r.name, r.holds, r.detail) for r in rows), bool(assumptions.runnable(rows)))
 
 

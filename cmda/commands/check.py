@@ -1,15 +1,16 @@
 """``cmda check SCENARIO``: which of the paper's assumptions hold (exit 1 when not runnable).
 
 Every row is computed: ``holds``, ``FAILS`` or ``unknown`` with the reason (cmda.harness.assumptions);
-the model bounds of an ODE model take about a minute of CPU. Then what ``cmda run`` builds for each agent
-(cmda.harness.build): a design that would not build in ``run`` is refused here with the same line (exit 2).
+the model bounds of an ODE model run on generated C (CasADi's VM without a compiler). Then what
+``cmda run`` builds for each agent (cmda.harness.build.check, shared with ``cmda.check``): a design
+that would not build in ``run`` is refused here with the same line (exit 2).
 """
 
 from __future__ import annotations
 
 import argparse
 
-from cmda.commands.base import CliError, ExitCode, design, load_experiment
+from cmda.commands.base import CliError, ExitCode, load_experiment
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -20,14 +21,8 @@ def run(args: argparse.Namespace) -> int:
     from cmda.harness import assumptions, build
 
     exp = load_experiment(args.scenario)
-    designs = design(exp)
     try:
-        refs = build.references(exp, designs)
-        rows = assumptions.report(exp, designs, refs=refs)
-    except Exception as exc:  # noqa: BLE001 - a solver error in the report: one line naming it
-        raise CliError(f"{exp.source}: assumption report: {type(exc).__name__}: {exc}") from None
-    try:  # what cmda run builds at each join (tracking MPC, fallback law): check and run agree on what runs
-        build.build(exp, designs, refs)
+        rows = build.check(exp)
     except build.BuildError as exc:
         raise CliError(str(exc)) from None
     print(f"scenario {exp.name} ({exp.source}):")

@@ -8,9 +8,10 @@ its smallest half-width (the paper's ``U`` is symmetric).
 Every row is computed; none is asserted. A row is ``holds`` or ``FAILS`` only when every number
 it depends on was computed and is finite; otherwise it is ``unknown``, with the reason. The
 model bounds (``delta_g``, ``L_f``, ``L_g``, ``w_max``) come from :func:`coordinator.bounds.model_bounds`,
-on an integration of the model's ODE accurate on all of ``X``; for an ODE model the scenario's
-own integration is compared with that reference. ``cmda run`` skips the model bounds (seconds
-to minutes for an ODE model): its rows then say "not computed here", never "holds".
+on an integration of the model's ODE accurate on all of ``X`` (generated C, cached; CasADi's VM
+without a compiler); for an ODE model the scenario's own integration is compared with that
+reference. ``cmda run`` skips the model bounds (seconds for an ODE model): its rows then say "not
+computed here", never "holds".
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from cmda.scenario.experiment import AgentSpec, Experiment
 from coordinator.bounds import Bound, model_bounds, not_computed
 from coordinator.design import AgentDesign, design_agent, nominal
 from coordinator.governor import GovernorInfeasible, Reference, solve_governor
+from coordinator.mpc.codegen import compile_externals
 
 MODEL_TOL = 1e-6  # the scenario's integration against the reference: max abs error over X x U
 
@@ -62,7 +64,8 @@ def agent_rows(exp: Experiment, spec: AgentSpec, design: AgentDesign | None = No
     rows.append(Row(aid, "(a) x0 in X, x_e in X, u_e in U", ok_a, f"x0={spec.x0.tolist()}"))
     dphi_ok = bool(np.isfinite(d.delta_phi))
     h_max = wb * d.delta_phi if dphi_ok else float("nan")
-    mb = model_bounds(spec.model, spec.X, spec.U, h_max if dphi_ok else 0.0) if bounds else _bounds_not_computed()
+    mb = (model_bounds(spec.model, spec.X, spec.U, h_max if dphi_ok else 0.0, compile=compile_externals)
+          if bounds else _bounds_not_computed())
     if spec.model.ode is not None:
         err = mb["model_error"]  # computed: a non-finite error (the map blows up where the reference does not) FAILS
         ok = None if err.status == "unknown" else bool(err.value <= MODEL_TOL)

@@ -64,3 +64,19 @@ def build(exp, designs: dict[str, AgentDesign], refs: dict[str, Reference | Gove
             design_fallback(d)
         except Exception as exc:  # noqa: BLE001 - what the coordinator would die of at the join: one line
             raise BuildError(f"{exp.source}: agents[{i}] ({a.id}): {step}: {type(exc).__name__}: {exc}") from None
+
+
+def check(exp) -> list:
+    """What ``cmda check`` and ``cmda.check`` compute: every design, every governor, the full assumption
+    report (with the model bounds), then :func:`build`; a design or build that fails raises
+    :class:`BuildError` (one line), the same that ``cmda run`` refuses the scenario with."""
+    from cmda.harness import assumptions
+
+    ds = designs(exp)
+    refs = references(exp, ds)
+    try:
+        rows = assumptions.report(exp, ds, refs=refs)
+    except Exception as exc:  # noqa: BLE001 - a solver error in the report: one line naming it
+        raise BuildError(f"{exp.source}: assumption report: {type(exc).__name__}: {exc}") from None
+    build(exp, ds, refs)  # what cmda run builds at each join: check and run agree on what runs
+    return rows

@@ -185,3 +185,14 @@ def compile_nlp_dependencies(name: str, solver: ca.Function, *,
     """The NLP's derivative functions as a cached shared library; load with
     ``casadi.nlpsol(name, "ipopt", str(path), opts)``."""
     return compile_source(name, nlp_dependencies_source(name, solver), cache=cache)
+
+
+def compile_externals(name: str, functions: list[ca.Function], *,
+                      cache: str | os.PathLike[str] | None = None) -> list[ca.Function] | None:
+    """``functions`` as generated C loaded back with ``casadi.external`` (same signatures: they map and take
+    numpy arrays as before); ``None`` without a working compiler (the caller uses CasADi's VM)."""
+    try:
+        so, _ = compile_source(name, generate_source(name, functions), cache=cache)
+    except CodegenError:
+        return None
+    return [ca.external(f.name(), str(so)) for f in functions]

@@ -209,3 +209,17 @@ def test_zenoh_transport_gives_the_inproc_trajectories():
     _same_arrays(cmda.run(base, transport="zenoh", steps=10, seed=2, **quiet).arrays,
                  cmda.run(base.with_seed(2), transport="inproc", steps=10, **quiet).arrays)
     assert np.array_equal(z.arrays["a1/x"][0], [-8.0, 4.0])
+
+
+@pytest.mark.timeout(120)
+def test_check_refuses_what_cmda_check_refuses_with_the_same_line(tmp_path: Path):
+    """``cmda.check`` runs the build step of ``cmda check`` (issue #21): a design that cannot be built is a
+    RunError (exit status 2) with the line the CLI prints, not a traceback out of the solver."""
+    exp = cmda.load(WINGROCK).replace(model={"kind": "linear", "A": [[1.5, 0.0], [0.0, 1.5]], "B": [[0.05], [0.05]]})
+    with pytest.raises(cmda.RunError) as got:
+        cmda.check(exp)
+    assert got.value.exit_status == 2 and "design: ValueError: expected (A, B) stabilisable" in str(got.value)
+    path = tmp_path / "unstabilisable.yaml"
+    path.write_text(exp.to_yaml())
+    rc, so, se = run_cli(["check", str(path)], 100, tmp_path / "logs")
+    assert rc == 2 and str(got.value).split(": ", 1)[1] in se, (rc, se)

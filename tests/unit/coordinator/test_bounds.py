@@ -118,3 +118,30 @@ def test_e_row_compares_and_prints_the_coordinators_bound_not_the_truth():
     data["agents"][0]["w_bound"] = 0.6  # 2 w_bound delta_phi = 1.2 > u_max = 1, while 2 ||W||_F = 0.2 would pass
     assert _rows(data)["(e) u_max > 2 w_bound delta_phi"].holds is False
 
+
+
+def test_folded_reference_is_the_unrolled_integration():
+    """The reference integration folds one RK4 substep (small derivatives and C); it is the same map."""
+    m = M.cstr_model(0.5, 4)
+    pts = BD._grid(BD._inside(Box(np.zeros(2), 2 * np.ones(2))), 5)
+    us = np.array([[0.0], [1.0], [2.0]])
+    for n in (4, 64):
+        unrolled = BD._evaluate(M.refined(m, n).F, pts, us)
+        assert np.allclose(BD._evaluate(BD.folded(m, n).F, pts, us), unrolled, rtol=1e-12, atol=1e-12, equal_nan=True)
+        assert np.allclose(BD._Substeps(m).evaluate(n, pts, us), unrolled, rtol=1e-12, atol=1e-12, equal_nan=True)
+
+
+def test_compiled_bounds_equal_those_on_casadis_vm(tmp_path):
+    """``cmda check`` computes the bounds on generated C (issue #21: seconds, not a minute): the same numbers."""
+    from coordinator.mpc.codegen import compile_externals
+
+    m = M.cstr_model(0.5, 4)
+    X, U = Box(np.zeros(2), np.array([1.0, 1.2])), Box(np.zeros(1), 2 * np.ones(1))  # cooler than X: fewer substeps
+    vm = BD.model_bounds(m, X, U, 0.25, per_axis=5)
+    c = BD.model_bounds(m, X, U, 0.25, per_axis=5, compile=lambda name, fns: compile_externals(name, fns, cache=tmp_path))
+    assert 4 < vm["reference"]["n_ref"] <= 128, vm["reference"]
+    assert any(tmp_path.glob("cmda_bounds*.so"))  # the compiled path ran
+    assert vm["reference"] == c["reference"]
+    for k in ("delta_g", "L_f", "L_g", "w_max", "model_error"):
+        assert c[k].status == vm[k].status, (k, c[k], vm[k])
+        assert c[k].value == pytest.approx(vm[k].value, rel=1e-9) or (np.isinf(c[k].value) and np.isinf(vm[k].value))
