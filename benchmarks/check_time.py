@@ -1,6 +1,7 @@
 """How long ``cmda check`` takes on each shipped scenario (issue #21: "every check bounded, in seconds").
 
-    .venv/bin/python benchmarks/check_time.py [--out DIR] [--scenarios cstr,wingrock]    # writes DIR/check_time.json
+    .venv/bin/python benchmarks/check_time.py [--out DIR] [--scenarios cstr,wingrock] [--shapes B-1-0.05-gov-5000]
+                                                                                        # writes DIR/check_time.json
 
 Each case is a fresh ``cmda check`` subprocess (imports included), timed in wall clock and in the
 child's CPU time (user + system, from ``resource.getrusage``). For an ODE model the model bounds
@@ -8,6 +9,8 @@ run on generated C (``coordinator.mpc.codegen.compile_externals``); three cases 
 in the same command: ``cold cache`` (a fresh ``CMDA_CACHE_DIR``: the compiler runs), ``warm cache``
 (the same folder again: the library is loaded), and ``no compiler`` (``CMDA_CC`` names a missing
 compiler: CasADi's virtual machine, the baseline). Every case must print the same rows.
+``--shapes``: named plausible-but-slow shapes of ``tests/unit/cmda/scenario/shapes.py`` (linear: no
+bounds to compile, one case each).
 """
 
 from __future__ import annotations
@@ -31,10 +34,10 @@ from _out import add_out_argument, write_result  # noqa: E402
 CMDA = [sys.executable, "-c", "import sys; from cmda.cli import main; sys.exit(main(sys.argv[1:]))"]
 
 
-def one(scenario: str, env: dict[str, str]) -> dict[str, object]:
+def one(path: Path, env: dict[str, str]) -> dict[str, object]:
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    r = subprocess.run([*CMDA, "check", str(ROOT / "scenarios" / f"{scenario}.yaml")], capture_output=True,
+    r = subprocess.run([*CMDA, "check", str(path)], capture_output=True,
                        text=True, env={**os.environ, **env}, timeout=900, check=False)
     wall = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -48,6 +51,7 @@ def one(scenario: str, env: dict[str, str]) -> dict[str, object]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenarios", default="cstr,cstr_assumptions,wingrock")
+    ap.add_argument("--shapes", default="", help="names of shapes.NAMED (tests/unit/cmda/scenario/shapes.py)")
     add_out_argument(ap)
     args = ap.parse_args()
     out: dict[str, object] = {"date": time.strftime("%Y-%m-%d %H:%M:%S"), "cpu": cpu_model(),
@@ -60,7 +64,7 @@ def main() -> int:
                      "no compiler": {"CMDA_CACHE_DIR": cache, "CMDA_CC": "cmda-no-such-compiler"}}
             got = {}
             for name, env in cases.items():
-                got[name] = r = one(sc, env)
+                got[name] = r = one(ROOT / "scenarios" / f"{sc}.yaml", env)
                 print(f"{sc:<18} {name:<12} {r['exit']:>4} {r['wall_s']:>8.2f} {r['cpu_s']:>8.2f}", flush=True)
             same = len({tuple(r["rows"]) for r in got.values()}) == 1
             ok &= same
@@ -70,6 +74,17 @@ def main() -> int:
             print(f"{sc:<18} no compiler / warm cache: wall {got['no compiler / warm cache']['wall']}x, "
                   f"cpu {got['no compiler / warm cache']['cpu']}x, same rows: {same}")
             out["cases"][sc] = got  # type: ignore[index]
+    if args.shapes:
+        sys.path.insert(0, str(ROOT / "tests" / "unit" / "cmda" / "scenario"))
+        import shapes
+
+        with tempfile.TemporaryDirectory(prefix="cmda-check-shape-") as tmp:
+            for name in args.shapes.split(","):
+                path = Path(tmp) / f"{name}.yaml"
+                path.write_text(shapes.NAMED[name])
+                r = one(path, {})
+                print(f"{name:<18} {'shape':<12} {r['exit']:>4} {r['wall_s']:>8.2f} {r['cpu_s']:>8.2f}", flush=True)
+                out["cases"][f"shape {name}"] = r  # type: ignore[index]
     out["load_after"] = os.getloadavg()[0]
     path = write_result(args.out, "check_time", out)
     print(f"wrote {path} (load {out['load_before']:.1f} -> {out['load_after']:.1f})")
