@@ -24,7 +24,8 @@ from coordinator.record import COLUMNS, coordinator_arrays
 
 AGENT_SUMS = ("deadline_misses", "commands_missed", "plan_steps", "fallback_steps", "saturated_steps",
               "nonfinite_inputs", "decode_errors", "stalls")
-COORD_SUMS = ("mpc_failures", "solves", "observations_missed", "superseded", "losses", "lost_s", "laws_sent")
+COORD_SUMS = ("mpc_failures", "solves", "observations_missed", "superseded", "losses", "lost_s", "laws_sent",
+              "late", "deferred", "tardy")
 
 
 def _dedupe(steps: np.ndarray) -> np.ndarray:

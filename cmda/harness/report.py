@@ -177,6 +177,7 @@ def build_metrics(exp: Experiment, mode: str, transport: str, clock: str, traj: 
                         "incarnation": c_meta.get("incarnation"), "sessions": c_meta.get("sessions"),
                         "failed": c_meta.get("failed"), "restarts": int(c_meta.get("restarts", 0)),
                         "timed_out": bool(c_meta.get("timed_out", False)),
+                        "ticks": c_meta.get("ticks"),  # serving in ticks: overloaded, late, deferred (issue #22)
                         "agents": c_meta.get("agents", {}), "events": c_meta.get("events", [])},
         "missing_agents": sorted(a.id for a in exp.agents if a.id not in agents),
     }
