@@ -155,8 +155,8 @@ def ask(kind: str, connect: str, blocks: int, per_block: int, profile: str | Non
                 if isinstance(m, msg.Command) and m.start_step == step:
                     return
 
-    while not tr.has_subscribers(k_obs):
-        time.sleep(0.01)
+    if not tr.wait_matched(k_obs, 60.0):  # (an older checkout's transport has no has_subscribers)
+        raise TimeoutError("nobody answers")
     step = 0
     for _ in range(200 if kind == "raw" else 1):  # warm-up (the cmda one: the join, governor included)
         once(step)
