@@ -164,12 +164,36 @@ def crossover(sizes: list[int], repeat: int = 5, number: int = 20) -> list[dict]
     return out
 
 
+def gil(K: int = 18) -> dict:
+    """Do the governors (HiGHS, OSQP through scipy) and MPCs of ``K`` agents prepare faster on two threads?"""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from cmda.scenario.load import load_experiment
+    from coordinator.controller import controllers
+    from coordinator.design import design_all
+
+    exp = load_experiment(str(fleet_scenario(2 * K + 1)))
+    ctrls = list(controllers(design_all(exp)).values())
+    ctrls[0].prepare()  # imports, first calls
+    t = time.perf_counter()
+    for c in ctrls[1:K + 1]:
+        c.prepare()
+    seq = time.perf_counter() - t
+    t = time.perf_counter()
+    with ThreadPoolExecutor(2) as ex:
+        list(ex.map(lambda c: c.prepare(), ctrls[K + 1:]))
+    par = time.perf_counter() - t
+    print(f"{K} prepares: in turn {seq:.2f} s, on two threads {par:.2f} s", flush=True)
+    return {"prepares": K, "in_turn_s": seq, "two_threads_s": par}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--agents", type=int, nargs="+", default=[10, 100, 1000])
     ap.add_argument("--startup", type=int, nargs="+", default=[100, 1000], help="fleet sizes of the start-up runs")
     ap.add_argument("--ticks", type=int, default=50)
     ap.add_argument("--startup-only", action="store_true")
+    ap.add_argument("--gil-only", action="store_true", help="only the threads-vs-in-turn preparation")
     ap.add_argument("--crossover", type=int, nargs="*", default=[2, 4, 8, 16, 32],
                     help="fleet sizes of the batched-vs-per-agent solve comparison")
     add_out_argument(ap)
@@ -179,6 +203,10 @@ def main() -> int:
     out: dict = {"cpu": cpu_model(), "cpus": os.cpu_count(), "date": time.strftime("%Y-%m-%d %H:%M"),
                  "code": str(Path(coordinator.__file__).resolve().parents[1]),
                  "load_before": os.getloadavg(), "startup": [], "ticks": []}
+    out["gil"] = gil()
+    if args.gil_only:
+        print(f"wrote {write_result(args.out, 'coordinator_ticks_gil', out)}")
+        return 0
     for M in args.startup:
         r = startup(M)
         out["startup"].append(r)
