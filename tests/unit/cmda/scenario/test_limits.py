@@ -9,7 +9,7 @@ numbers, truncations, random byte edits) from a fixed seed.
 The plausible-but-slow shapes and extreme magnitudes (``shapes.py``: ``B = [[1], [0.05]]``, nearly
 uncontrollable ``B``, unstable ``A`` with long horizons, weights over 24 decades, ``dt``/``epsilon``/
 ``beta``/``Qf`` at 1e+-300, and a seeded fuzz of linear models) each run in a subprocess killed after
-60 s: ``cmda check`` and the build step of ``cmda run`` must agree (both refuse with one line, or check
+180 s: ``cmda check`` and the build step of ``cmda run`` must agree (both refuse with one line, or check
 says runnable and the build succeeds).
 """
 
@@ -35,7 +35,8 @@ from cmda.scenario.load import load_experiment
 ROOT = Path(__file__).resolve().parents[4]
 BASE = (ROOT / "scenarios" / "wingrock.yaml").read_text()
 CASE_S = 30  # seconds per case (SIGALRM), generous for a loaded 2-core machine (a case takes milliseconds here)
-SHAPE_S = 60  # seconds per shape (subprocess timeout): cmda check and the build of cmda run together
+SHAPE_S = 180  # seconds per shape (subprocess timeout; a hang, not a speed): cmda check and the build of cmda run
+# together; the slowest, B-1-0.05-gov-5000, solves its governors twice in ~20 s of CPU (benchmarks/check_time.py)
 
 
 class CaseTimeout(Exception):
