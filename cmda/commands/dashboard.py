@@ -52,6 +52,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--summary-file", metavar="FILE.json", help="write the closing report (per agent) as JSON")
     p.add_argument("--scenario", metavar="FILE.yaml",
                    help="the run's scenario: name the series and views with its names and units (names:)")
+    p.add_argument("--view", choices=("auto", "fleet", "agents"), default="auto",
+                   help="fleet: distributions over agents plus the panels of a few agents; agents: every agent's "
+                        "own panels; auto (default): fleet when the run has more than 12 agents (docs/dashboard.md)")
+    p.add_argument("--focus", default="", metavar="IDS",
+                   help="fleet view: agents whose own panels are always logged (comma-separated ids)")
+    p.add_argument("--focus-max", type=int, default=32, metavar="N",
+                   help="fleet view: at most N agents detailed (the named ones, then the worst by tracking error)")
     p.add_argument("--until-done", action="store_true",
                    help="stop by itself once the run is over (its coordinator has left), or when no coordinator "
                         "appears within --wait-link S; exit 1 if no telemetry arrived")
@@ -128,7 +135,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         dash = run_dashboard(rid, transport=transport, mode=args.viewer, rrd_path=args.out, stop=stop,
                              on_ready=ready, token=keys.alive(rid, "dashboard", node), grpc_port=args.grpc_port,
-                             web_port=args.web_port, flush_every=args.flush_every, signals=signals)
+                             web_port=args.web_port, flush_every=args.flush_every, signals=signals,
+                             view=args.view, focus=[a for a in args.focus.split(",") if a],
+                             focus_max=args.focus_max)
     finally:
         transport.close()
         for s, h in old.items():

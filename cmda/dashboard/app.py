@@ -33,6 +33,7 @@ from typing import Any
 
 from cmda.dashboard.blueprint import build_blueprint, series_style, text_document
 from cmda.dashboard.coverage import Coverage
+from cmda.dashboard.fleetmap import FLEET_THRESHOLD, Bars, FleetMapper, Focus, Texts
 from cmda.dashboard.mapping import ColumnBatch, Document, Layout, LogLine, Output, SeriesStyle, TelemetryMapper
 from cmda.dashboard.sinks import MODES, NullRecording, Recording, RerunRecording
 from cmda.scenario.experiment import Signals
@@ -41,6 +42,13 @@ from cmda.wire import messages as msg
 
 TELEMETRY = (msg.AgentTelemetry, msg.CoordinatorTelemetry, msg.LinkTelemetry, msg.AgentInfo, msg.DesignInfo,
              msg.Event)
+VIEWS = ("auto", "fleet", "agents")
+# the per-agent rows the fleet view details only for focused agents: type -> (telemetry kind, agent of the message)
+_ROWS: dict[type, tuple[str, Callable[[Any], str]]] = {
+    msg.AgentTelemetry: ("agent", lambda m: m.header.sender), msg.AgentStatus: ("status", lambda m: m.header.sender),
+    msg.CoordinatorTelemetry: ("coordinator", lambda m: m.agent),
+    msg.LinkTelemetry: ("link", lambda m: m.link.partition("/")[0]),
+}
 # telemetry kind -> (the message type it carries, its sender: "key" = the key's last chunk, None = not checked)
 KINDS: dict[str, tuple[type, str | None]] = {
     "agent": (msg.AgentTelemetry, "key"), "agent_info": (msg.AgentInfo, "key"), "event": (msg.Event, "key"),
@@ -69,9 +77,15 @@ class Dashboard:
                  grpc_port: int | None = None, web_port: int | None = None, application_id: str = "cmda",
                  agent_ids: Sequence[str] = (), flush_every: int = 256, max_latency_s: float = 0.5,
                  bind_ip: str = "127.0.0.1", web_viewer: bool = True, quiet: bool = False,
-                 signals: Mapping[str, Signals] | None = None, notebook: Any = None):
+                 signals: Mapping[str, Signals] | None = None, notebook: Any = None, view: str = "auto",
+                 focus: Sequence[str] = (), focus_max: int = 32, fleet_threshold: int = FLEET_THRESHOLD):
         if mode not in (*MODES, "notebook"):
             raise ValueError(f"mode: expected one of {(*MODES, 'notebook')}, got {mode!r}")
+        if view not in VIEWS:
+            raise ValueError(f"view: expected one of {VIEWS}, got {view!r}")
+        self.view, self.fleet_threshold = view, int(fleet_threshold)
+        self._focus, self._focus_max = tuple(focus), int(focus_max)
+        self.fleet: FleetMapper | None = None  # the fleet view's mapping, once it is on
         self.run_id, self.application_id = run_id, application_id
         self.flush_every, self.max_latency_s = max(1, int(flush_every)), float(max_latency_s)
         self.quiet = quiet
@@ -85,6 +99,10 @@ class Dashboard:
         self.last_error: str | None = None
         self._last_flush = time.monotonic()
         self._closed = False
+        known = max(len(set(agent_ids)), len(self.signals))  # the scenario's agents, when given
+        if mode != "none" and (view == "fleet" or (view == "auto" and known > self.fleet_threshold)):
+            self._start_fleet(())
+            agent_ids = sorted(self.fleet.focus)  # type: ignore[union-attr]
         self.recording: Recording
         if mode == "none":  # records nothing; its agents are only those seen (agent_ids are for the layout)
             self.mapper = TelemetryMapper(run_id, flush_every=self.flush_every, build=False)
@@ -96,13 +114,13 @@ class Dashboard:
                                           signals=self.signals)
             self.recording = NotebookRecording(run_id, rrd_path=rrd_path or f"{run_id}.rrd",
                                                application_id=application_id, live=notebook,
-                                               blueprint=build_blueprint(agent_ids, self.signals), say=self._say)
+                                               blueprint=self._blueprint(agent_ids), say=self._say)
         else:
             self.mapper = TelemetryMapper(run_id, flush_every=self.flush_every, agent_ids=agent_ids,
                                           signals=self.signals)
             self.recording = RerunRecording(run_id, mode=mode, rrd_path=rrd_path, grpc_port=grpc_port,
                                             web_port=web_port, application_id=application_id, bind_ip=bind_ip,
-                                            web_viewer=web_viewer, blueprint=build_blueprint(agent_ids, self.signals),
+                                            web_viewer=web_viewer, blueprint=self._blueprint(agent_ids),
                                             say=self._say)
         self.samples: dict[str, int] = self.mapper.samples  # decoded samples of this run per message kind
         self.mode = self.recording.mode
@@ -116,7 +134,14 @@ class Dashboard:
 
     @property
     def agents(self) -> list[str]:
-        return self.mapper.agents
+        return self.coverage.agents if self.fleet is not None else self.mapper.agents
+
+    def _start_fleet(self, detailed: Iterable[str]) -> None:
+        """The fleet view on: the named agents and ``detailed`` (those already shown) keep their panels."""
+        self.fleet = FleetMapper(self.run_id, focus=(*self._focus, *detailed), focus_max=self._focus_max)
+
+    def _blueprint(self, agents: Iterable[str]) -> Any:
+        return build_blueprint(agents, self.signals, fleet=self.fleet is not None)
 
     @property
     def blueprints_sent(self) -> int:
@@ -149,9 +174,27 @@ class Dashboard:
             self._drop("undecodable", f"{key}: {type(exc).__name__}: {exc}")
             return
         try:
-            if self.mapper.add(m):
+            fleet = self.fleet
+            row = _ROWS.get(type(m)) if fleet is not None else None
+            if row is not None and not fleet.detailed(row[1](m)):  # type: ignore[union-attr]
+                # the fleet view: aggregated, not detailed (a row of this run: accept() checked the run id)
+                fleet.add(m)  # type: ignore[union-attr]
+                took = True
+                self.mapper.samples[row[0]] = self.mapper.samples.get(row[0], 0) + 1
+            else:
+                took = self.mapper.add(m)
+                if took and fleet is not None:
+                    fleet.add(m)
+            if took:
                 notes = self.coverage.add(m)
+                if fleet is None and self.view == "auto" and len(self.coverage) > self.fleet_threshold \
+                        and self.mode != "none":
+                    self._start_fleet(self.mapper.agents)
+                    self._emit([Focus(tuple(sorted(self.fleet.focus)))])  # type: ignore[union-attr]
+                    self.fleet.add(m)  # type: ignore[union-attr]
                 self._emit(self.mapper.drain())
+                if self.fleet is not None:
+                    self._emit(self.fleet.drain())
                 for note in notes:
                     self._say(note.text.removeprefix("[dashboard] "))
                     self.recording.log_event(note)
@@ -160,17 +203,19 @@ class Dashboard:
         except Exception as exc:  # noqa: BLE001 - an observer must never take the caller down
             self._drop("invalid", f"{key}: {type(exc).__name__}: {exc}")
             return
-        if self.mapper.pending and time.monotonic() - self._last_flush > self.max_latency_s:
-            self.flush()
+        self.tick()
 
     def tick(self) -> None:
         """Flush if the oldest buffered row is older than ``max_latency_s`` (call it when idle)."""
-        if self.mapper.pending and time.monotonic() - self._last_flush > self.max_latency_s:
+        pending = self.mapper.pending or (self.fleet is not None and self.fleet.pending)
+        if pending and time.monotonic() - self._last_flush > self.max_latency_s:
             self.flush()
 
     def flush(self) -> None:
-        """Send every buffered row now."""
+        """Send every buffered row now (the fleet's open step stays open until a later step or close)."""
         self._emit(self.mapper.drain(force=True))
+        if self.fleet is not None:
+            self._emit(self.fleet.drain(force=True))
         self._last_flush = time.monotonic()
 
     def close(self) -> None:
@@ -179,6 +224,8 @@ class Dashboard:
             return
         self._closed = True
         try:
+            if self.fleet is not None:
+                self.fleet.finish()
             self.flush()
         except Exception as exc:  # noqa: BLE001 - still close the sinks so the file gets its footer
             self.last_error = f"flush: {type(exc).__name__}: {exc}"
@@ -215,7 +262,12 @@ class Dashboard:
             elif isinstance(item, LogLine):
                 rec.log_event(item)
             elif isinstance(item, Layout):
-                rec.send_blueprint(build_blueprint(item.agents, self.signals))
+                if self.fleet is None:  # the fleet view's layout follows its focus, not every new agent
+                    rec.send_blueprint(build_blueprint(item.agents, self.signals))
+            elif isinstance(item, (Bars, Texts)):
+                rec.send_fleet(item)
+            elif isinstance(item, Focus):
+                rec.send_blueprint(build_blueprint(item.agents, self.signals, fleet=True))
             else:  # pragma: no cover - every Output is handled above
                 raise TypeError(f"not a mapping output: {type(item).__name__}")
 

@@ -15,6 +15,7 @@ from typing import Any
 import rerun as rr
 import rerun.blueprint as rrb
 
+from cmda.dashboard.fleetmap import HISTOGRAMS, LABELS, METRICS
 from cmda.dashboard.labels import listing
 from cmda.dashboard.mapping import NEG_W_LABEL, SOURCE_LABEL, Document, SeriesStyle, entity_name
 from cmda.scenario.experiment import Signals
@@ -50,13 +51,29 @@ def agent_views(a: str, signals: Signals | None = None) -> list[rrb.TimeSeriesVi
     ]
 
 
-def build_blueprint(agent_ids: Iterable[str], signals: Mapping[str, Signals] | None = None) -> rrb.Blueprint:
+def fleet_views() -> list[Any]:
+    """The fleet tab's views: p50/p90/max over agents per metric, histograms, the worst agents."""
+    views: list[Any] = [rrb.TimeSeriesView(name=f"fleet: {LABELS[m]}, p50 / p90 / max over agents",
+                                           origin=f"/fleet/{m}") for m in METRICS]
+    views.append(rrb.TimeSeriesView(name="fleet: agents, deadline misses of all agents", origin="/fleet",
+                                    contents=["$origin/agents", "$origin/deadline_misses_total"]))
+    views += [rrb.BarChartView(name=f"fleet: histogram of {LABELS[m]} (agents per bin)",
+                               origin=f"/fleet/hist/{m}") for m in HISTOGRAMS]
+    views.append(rrb.TextDocumentView(name="fleet: worst agents", origin="/fleet/worst"))
+    return views
+
+
+def build_blueprint(agent_ids: Iterable[str], signals: Mapping[str, Signals] | None = None, *,
+                    fleet: bool = False) -> rrb.Blueprint:
     """The default layout: one tab per agent (a 3x3 grid of time series) plus a coordinator tab.
 
-    ``signals``: names and units per agent id (the scenario's), shown in the views' titles."""
+    ``signals``: names and units per agent id (the scenario's), shown in the views' titles. ``fleet``:
+    the fleet view first (a 4x3 grid of distributions over agents), and tabs only for ``agent_ids``
+    (the focused agents, docs/dashboard.md)."""
     named = {entity_name(a): s for a, s in (signals or {}).items()}
     agents = sorted({entity_name(a) for a in agent_ids})
-    tabs: list[Any] = [rrb.Grid(*agent_views(a, named.get(a)), grid_columns=3, name=f"agent {a}") for a in agents]
+    tabs: list[Any] = [rrb.Grid(*fleet_views(), grid_columns=4, name="fleet")] if fleet else []
+    tabs += [rrb.Grid(*agent_views(a, named.get(a)), grid_columns=3, name=f"agent {a}") for a in agents]
     misses = [f"/agents/{a}/deadline_misses" for a in agents] or ["/agents/*/deadline_misses"]
     tabs.append(rrb.Grid(
         rrb.TimeSeriesView(name="coordinator: solve time [ms] per agent", origin="/coordinator/solve_ms"),

@@ -106,6 +106,9 @@ class Coverage:
     def agents(self) -> list[str]:
         return sorted(self._agents)
 
+    def __len__(self) -> int:  # the agents seen
+        return len(self._agents)
+
     def summary(self) -> dict[str, dict[str, Any]]:
         """Per agent: ``agent`` and ``coordinator`` rows (count, first/last step, gaps), ``link`` rows,
         ``agent_info`` (the step it named, or None), ``design`` (bool), ``late_from`` (or None)."""

@@ -118,6 +118,10 @@ class NotebookRecording:
         self.file.send(batch)
         self.live.send(batch)
 
+    def send_fleet(self, item: Any) -> None:
+        self.file.send_fleet(item)
+        self.live.send_fleet(item)
+
     def log_static(self, path: str, archetype: Any) -> None:
         self.file.log_static(path, archetype)
         self.live.log_static(path, archetype)

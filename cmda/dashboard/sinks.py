@@ -28,8 +28,10 @@ import urllib.parse
 from collections.abc import Callable
 from typing import Any, Protocol
 
+import numpy as np
 import rerun as rr
 
+from cmda.dashboard.fleetmap import Bars, Texts
 from cmda.dashboard.mapping import ColumnBatch, LogLine
 from cmda.transport.base import free_port
 
@@ -47,6 +49,7 @@ class Recording(Protocol):
     blueprints_sent: int        # the initial blueprint counts
 
     def send(self, batch: ColumnBatch) -> None: ...
+    def send_fleet(self, item: Bars | Texts) -> None: ...  # a fleet histogram, or the worst-agents table
     def log_static(self, path: str, archetype: Any) -> None: ...
     def log_event(self, line: LogLine) -> None: ...
     def send_blueprint(self, blueprint: Any) -> None: ...
@@ -63,6 +66,9 @@ class NullRecording:
     blueprints_sent = 0
 
     def send(self, batch: ColumnBatch) -> None:
+        pass
+
+    def send_fleet(self, item: Bars | Texts) -> None:
         pass
 
     def log_static(self, path: str, archetype: Any) -> None:
@@ -102,6 +108,25 @@ class StreamLog:
     def send(self, batch: ColumnBatch) -> None:
         self.rec.send_columns(batch.path, indexes=self._indexes(batch),
                               columns=rr.Scalars.columns(scalars=batch.values))
+
+    def send_fleet(self, item: Bars | Texts) -> None:
+        """A histogram (one ``BarChart`` row: rare, every few steps) or the worst-agents table (columns)."""
+        if isinstance(item, Texts):
+            idx = [rr.TimeColumn("step", sequence=item.steps)]
+            if item.sim_time is not None:
+                idx.append(rr.TimeColumn("sim_time", duration=item.sim_time))
+            self.rec.send_columns(item.path, indexes=idx,
+                                  columns=rr.TextDocument.columns(text=item.texts, media_type=["text/markdown"]
+                                                                  * len(item.texts)))
+            return
+        self.rec.set_time("step", sequence=item.step)
+        if item.sim_time is not None:
+            self.rec.set_time("sim_time", duration=item.sim_time)
+        try:
+            e = item.edges
+            self.rec.log(item.path, rr.BarChart(item.values, abscissa=(e[:-1] + e[1:]) / 2, widths=np.diff(e)))
+        finally:
+            self.rec.reset_time()
 
     def log_static(self, path: str, archetype: Any) -> None:
         self.rec.log(path, archetype, static=True)
