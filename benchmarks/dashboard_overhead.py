@@ -3,6 +3,7 @@
     .venv/bin/python benchmarks/dashboard_overhead.py
     .venv/bin/python benchmarks/dashboard_overhead.py --steps 20000 --agents 4 --work-n 32 --repeat 5
     .venv/bin/python benchmarks/dashboard_overhead.py --scenario scenarios/wingrock.yaml   # + a real run
+    .venv/bin/python benchmarks/dashboard_overhead.py --fleet 1000 --fleet-only            # a fleet of 1000
 
 One synthetic step does, per agent, the numeric work of a step (a ``work_n`` x ``work_n``
 matmul plus a small state update, like an agent's dynamics and adaptive law), builds the step's
@@ -17,6 +18,16 @@ in the same process would. Modes:
 
 A ``codec.decode`` variant (decode every message, nothing else) shows how much of the cost
 is the wire decoding that any in-process consumer pays.
+
+``--fleet M``: a dashboard process's own cost for ``M`` agents. The telemetry of ``--fleet-steps``
+steps (per agent and step an ``AgentTelemetry`` and a ``CoordinatorTelemetry``, plus two
+``LinkTelemetry`` with ``--fleet-links``) is encoded first; then the time of ``Dashboard.handle`` over
+that stream is measured (mode ``save``, a real ``FileSink``; the agents are known from the start, as
+from the scenario; no ``AgentInfo``, so each agent's "no AgentInfo" note is logged once), for the
+fleet view and for the per-agent view of every agent (``--fleet-variants``), against
+``cmda.wire.validate.accept`` of every sample alone (what any Python subscriber pays). Reported per
+step, per agent-step, as the share of one core at 20 Hz, and in ``.rrd`` bytes per step (what the
+viewer has to ingest and keep).
 
 Every variant runs ``--repeat`` times, interleaved; the best (minimum) time is reported in
 µs per step, plus the ratio to the baseline and the extra µs per step. ``close()`` (final flush
@@ -35,7 +46,7 @@ from pathlib import Path
 import numpy as np
 from _out import add_out_argument, write_result  # benchmarks/ is on sys.path when a script runs
 
-from cmda.dashboard.app import Dashboard
+from cmda.dashboard.app import TELEMETRY, Dashboard
 from cmda.wire import codec, keys
 from cmda.wire import messages as msg
 
@@ -110,6 +121,73 @@ def real_run(scenario: str, steps: int, mode: str | None, tmp: str, tag: str) ->
     return wall, cpu, time.perf_counter() - t0
 
 
+def fleet_stream(run: str, m: int, steps: int, links: bool) -> list[tuple[str, bytes]]:
+    """The encoded telemetry of ``steps`` steps of ``m`` agents (agent and coordinator, links if asked)."""
+    agents = [f"a{i + 1}" for i in range(m)]
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((m, 2))
+    K = np.zeros((m, 1, 2))
+    out = []
+    for k in range(steps):
+        x += 0.01 * np.c_[x[:, 1], -x[:, 0]]
+        K -= 0.001 * x[:, None, :]
+        out += [item for item in _step_messages(run, agents, k, x, K, 0.05) if links or "/tel/link/" not in item[0]]
+    return out
+
+
+def fleet_bench(m: int, steps: int, links: bool, repeat: int, tmp: str,
+                variants: tuple[str, ...] = ("accept", "fleet", "agents")) -> dict:
+    """CPU and wall time of a dashboard's handle() over the stream of ``m`` agents, per view (module doc)."""
+    from cmda.wire import validate
+
+    run = f"bench-fleet-{m}"
+    stream = fleet_stream(run, m, steps, links)
+    res: dict = {"agents": m, "steps": steps, "links": links, "messages": len(stream), "variants": {}}
+    for r in range(repeat):
+        for v in ("accept", *[v for v in variants if v != "accept"]):  # the baseline always
+            dash = None
+            path = Path(tmp) / f"fleet-{v}-{r}.rrd"
+            if v != "accept":
+                # the agents are known from the start (as from the scenario): one blueprint, not one per new agent
+                dash = Dashboard(run, mode="save", rrd_path=str(path), web_viewer=False, quiet=True, view=v,
+                                 agent_ids=[f"a{i + 1}" for i in range(m)])
+            t0, c0 = time.perf_counter(), time.process_time()
+            if dash is None:
+                for _key, payload in stream:
+                    validate.accept(payload, expect=TELEMETRY, run_id=run)
+            else:
+                for key, payload in stream:
+                    dash.handle(key, payload)
+            t1, c1 = time.perf_counter(), time.process_time()
+            close_s = 0.0
+            if dash is not None:
+                dash.close()
+                close_s = time.perf_counter() - t1
+                assert dash.dropped == 0, dash.last_error
+            cpu, wall = c1 - c0 + (time.process_time() - c1), t1 - t0 + close_s  # close() included
+            best = res["variants"].get(v)
+            if best is None or cpu < best["cpu_s"]:
+                res["variants"][v] = {"cpu_s": cpu, "wall_s": wall, "close_s": close_s,
+                                      "rrd_bytes": path.stat().st_size if path.exists() else 0,
+                                      "focused": len(dash.fleet.focus) if dash is not None and dash.fleet else None}
+    base = res["variants"]["accept"]["cpu_s"]
+    print(f"fleet: {m} agents x {steps} steps, {len(stream)} messages ({len(stream) / (m * steps):.0f} per "
+          f"agent-step), mode save, best of {repeat} (close() included)")
+    print(f"{'variant':<28}{'CPU ms/step':>12}{'µs/agent-step':>15}{'core @20 Hz':>12}{'ratio':>7}"
+          f"{'wall ms/step':>13}{'rrd kB/step':>12}")
+    for v, d in res["variants"].items():
+        ms = d["cpu_s"] / steps * 1e3
+        d.update(cpu_ms_per_step=ms, cpu_us_per_agent_step=ms * 1e3 / m, core_share_20hz=ms / 50.0,
+                 ratio_to_accept=d["cpu_s"] / base, wall_ms_per_step=d["wall_s"] / steps * 1e3,
+                 rrd_kb_per_step=d["rrd_bytes"] / steps / 1e3)
+        label = {"accept": "validate.accept only", "fleet": f"dashboard, fleet view ({d['focused']} focused)",
+                 "agents": "dashboard, every agent's panels"}[v]
+        print(f"{label:<28}{ms:>12.1f}{d['cpu_us_per_agent_step']:>15.1f}{d['core_share_20hz']:>12.2f}"
+              f"{d['ratio_to_accept']:>7.2f}{d['wall_ms_per_step']:>13.1f}{d['rrd_kb_per_step']:>12.1f}")
+    print("(core @20 Hz: CPU seconds per second of a 20 Hz run, > 1 means one core cannot keep up)")
+    return res
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--steps", type=int, default=5000)
@@ -122,7 +200,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scenario", metavar="YAML", help="also time a real in-process run (cmda.runner.run_inproc) "
                    "of this scenario without and with the dashboard (save) as the bus observer")
     p.add_argument("--scenario-steps", type=int, default=300)
+    p.add_argument("--fleet", type=int, default=0, metavar="M", help="also time a dashboard of M agents (module doc)")
+    p.add_argument("--fleet-steps", type=int, default=200)
+    p.add_argument("--fleet-links", action="store_true", help="with --fleet: two LinkTelemetry per agent-step too")
+    p.add_argument("--fleet-only", action="store_true", help="only the --fleet case")
+    p.add_argument("--fleet-variants", default="accept,fleet,agents",
+                   help="with --fleet: which of accept (the baseline, always run), fleet, agents")
     args = p.parse_args(argv)
+    if args.fleet_only:
+        if not args.fleet:
+            p.error("--fleet-only needs --fleet M")
+        with tempfile.TemporaryDirectory() as tmp:
+            res = fleet_bench(args.fleet, args.fleet_steps, args.fleet_links, args.repeat, tmp,
+                              tuple(args.fleet_variants.split(",")))
+        print(f"written to {write_result(args.out, 'dashboard_overhead', {'fleet': res})}")
+        return 0
     agents = [f"a{i + 1}" for i in range(args.agents)]
     modes = [m for m in args.modes.split(",") if m]
     variants = ["baseline", "decode", *modes]
@@ -191,6 +283,10 @@ def main(argv: list[str] | None = None) -> int:
                           "cpu_ms_per_step_without": cn / n * 1e3, "wall_ms_per_step_with_save": ws / n * 1e3,
                           "cpu_ms_per_step_with_save": cs / n * 1e3, "wall_ratio": ws / wn, "cpu_ratio": cs / cn,
                           "close_ms": close_s * 1e3}
+    if args.fleet:
+        with tempfile.TemporaryDirectory() as tmp:
+            result["fleet"] = fleet_bench(args.fleet, args.fleet_steps, args.fleet_links, args.repeat, tmp,
+                                          tuple(args.fleet_variants.split(",")))
     print(f"written to {write_result(args.out, 'dashboard_overhead', result)}")
     return 0
 

@@ -82,11 +82,19 @@ class FleetAggregator:
         from :meth:`index` and a vector)."""
         row = self._row[metric]
         if isinstance(agents, str):
-            i = self.index((agents,))[0]  # first: it may grow the arrays
-            self._values[row, i] = float(values)  # type: ignore[arg-type]
+            self.observe_agent(agents, ((metric, values),))  # type: ignore[arg-type]
             return
         idx = agents if isinstance(agents, np.ndarray) and agents.dtype.kind in "iu" else self.index(agents)
         self._values[row, idx] = np.asarray(values, dtype=np.float64)
+
+    def observe_agent(self, agent: str, values: Iterable[tuple[str, float]]) -> None:
+        """The latest values of one agent: ``(metric, value)`` pairs (the per-agent message's fast path)."""
+        i = self._index.get(agent)
+        if i is None:
+            i = int(self.index((agent,))[0])  # first: it may grow the arrays
+        arr, rows = self._values, self._row
+        for metric, v in values:
+            arr[rows[metric], i] = v
 
     def value(self, metric: str, agent: str) -> float:
         i = self._index.get(agent)

@@ -21,6 +21,7 @@ Outputs (for :mod:`cmda.dashboard.app`, like :mod:`cmda.dashboard.mapping`'s):
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 
@@ -108,16 +109,15 @@ class FleetMapper:
             elif step > self._open:
                 self.close_step(self._open)
                 self._open = step
-            a = entity_name(hdr.sender)
-            x, ref = np.ravel(m.x), np.ravel(m.x_ref)
-            agg.observe("tracking_error", a, float(np.linalg.norm(x - ref)) if ref.size == x.size else np.nan)
-            agg.observe("weight_error", a, m.weight_error)
-            agg.observe("deadline_misses", a, m.deadline_misses)
-            agg.observe("round_trip_ms", a, m.round_trip_ms)
+            x, ref = m.x.ravel().tolist(), m.x_ref.ravel().tolist()
+            agg.observe_agent(entity_name(hdr.sender), (
+                ("tracking_error", math.dist(x, ref) if len(ref) == len(x) else math.nan),  # NaN if no reference
+                ("weight_error", m.weight_error), ("deadline_misses", m.deadline_misses),
+                ("round_trip_ms", m.round_trip_ms)))
         elif isinstance(m, msg.CoordinatorTelemetry):
             if not m.agent:
                 return False
-            agg.observe("solve_ms", entity_name(m.agent), m.solve_ms)
+            agg.observe_agent(entity_name(m.agent), (("solve_ms", m.solve_ms),))
         elif isinstance(m, msg.LinkTelemetry):
             agent, _, direction = m.link.partition("/")
             a = entity_name(agent)

@@ -17,19 +17,17 @@ from __future__ import annotations
 
 import base64
 import importlib.util
-import io
 import json
 import os
 import re
-import shutil
 import signal
 import subprocess
 import time
 import urllib.request
 from pathlib import Path
 
-import numpy as np
 import pytest
+from _browser import CDP, chromium_binary, screenshot_stats
 from _rrd import missing_steps
 from _runtime_helpers import SCENARIO, assert_verdict_ok_or_late, cmda_argv
 
@@ -49,52 +47,9 @@ WIDTH, HEIGHT, STEPS = (1600, 1000, 300) if UPDATE else (1280, 800, 200)  # real
 RENDER_DEADLINE_S = 150.0  # from navigation to a rendered dashboard (80 s was not always enough in CI)
 
 
-def _chromium() -> str | None:
-    for c in ("/usr/lib/chromium/chromium-headless-shell", shutil.which("chromium-headless-shell"),
-              "/usr/lib/chromium/chromium", shutil.which("chromium"), "/usr/bin/chromium"):
-        if c and os.access(c, os.X_OK):
-            return c
-    return None
-
-
-class CDP:
-    def __init__(self, ws_url: str):
-        import websocket
-
-        self.ws = websocket.create_connection(ws_url, timeout=90)
-        self.n = 0
-
-    def call(self, method: str, *, timeout: float = 90.0, **params: object) -> dict:
-        """One CDP command; ``websocket.WebSocketTimeoutException`` after ``timeout`` seconds."""
-        self.ws.settimeout(max(1.0, timeout))
-        self.n += 1
-        self.ws.send(json.dumps({"id": self.n, "method": method, "params": params}))
-        while True:
-            m = json.loads(self.ws.recv())
-            if m.get("id") == self.n:
-                if "error" in m:
-                    raise RuntimeError(f"{method}: {m['error']}")
-                return m["result"]
-
-    def close(self) -> None:
-        self.ws.close()
-
-
-def _stats(png: bytes) -> tuple[int, float, int]:
-    """(distinct colours, pixel std, pixels close to the palette's blue and orange series colours)."""
-    from PIL import Image
-
-    im = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
-    flat = im.reshape(-1, 3)
-    distinct = len(np.unique(flat[:, 0] * 65536 + flat[:, 1] * 256 + flat[:, 2]))
-    series = sum(int((np.abs(flat - np.array(c)).sum(axis=1) < 40).sum()) for c in ((31, 119, 180), (255, 127, 14)))
-    return distinct, float(im.std()), series
-
-
-
 @pytest.mark.timeout(330)
 def test_web_viewer_shows_a_realtime_run_over_zenoh_in_headless_chromium(tmp_path: Path, spawn) -> None:
-    chrome_bin = _chromium()
+    chrome_bin = chromium_binary()
     if chrome_bin is None:
         pytest.skip("no headless Chromium: install the Debian package chromium-headless-shell (or chromium)")
     websocket = pytest.importorskip("websocket", reason="websocket-client is needed to drive Chromium over CDP")
@@ -145,7 +100,7 @@ def test_web_viewer_shows_a_realtime_run_over_zenoh_in_headless_chromium(tmp_pat
                                                  timeout=deadline - time.monotonic())["data"])
             except websocket.WebSocketTimeoutException:
                 return None
-            return data, _stats(data)
+            return data, screenshot_stats(data)
 
         def rendered(st: tuple[int, float, int]) -> bool:
             return st[0] > 1000 and st[2] > 2000  # the UI and the series (palette blue/orange) are drawn
