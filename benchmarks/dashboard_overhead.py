@@ -146,11 +146,12 @@ def fleet_bench(m: int, steps: int, links: bool, repeat: int, tmp: str,
     for r in range(repeat):
         for v in ("accept", *[v for v in variants if v != "accept"]):  # the baseline always
             dash = None
-            path = Path(tmp) / f"fleet-{v}-{r}.rrd"
+            path = Path(tmp) / f"fleet-{v.replace('/', '-')}-{r}.rrd"
             if v != "accept":
                 # the agents are known from the start (as from the scenario): one blueprint, not one per new agent
-                dash = Dashboard(run, mode="save", rrd_path=str(path), web_viewer=False, quiet=True, view=v,
-                                 agent_ids=[f"a{i + 1}" for i in range(m)])
+                dash = Dashboard(run, mode="save", rrd_path=str(path), web_viewer=False, quiet=True,
+                                 view="agents" if v == "agents" else "fleet", agent_ids=[f"a{i + 1}" for i in range(m)],
+                                 fleet_every=int(v.removeprefix("fleet/")) if v.startswith("fleet/") else 1)
             t0, c0 = time.perf_counter(), time.process_time()
             if dash is None:
                 for _key, payload in stream:
@@ -181,7 +182,7 @@ def fleet_bench(m: int, steps: int, links: bool, repeat: int, tmp: str,
                  ratio_to_accept=d["cpu_s"] / base, wall_ms_per_step=d["wall_s"] / steps * 1e3,
                  rrd_kb_per_step=d["rrd_bytes"] / steps / 1e3)
         label = {"accept": "validate.accept only", "fleet": f"dashboard, fleet view ({d['focused']} focused)",
-                 "agents": "dashboard, every agent's panels"}[v]
+                 "agents": "dashboard, every agent's panels"}.get(v, f"fleet view, every {v[6:]} steps")
         print(f"{label:<28}{ms:>12.1f}{d['cpu_us_per_agent_step']:>15.1f}{d['core_share_20hz']:>12.2f}"
               f"{d['ratio_to_accept']:>7.2f}{d['wall_ms_per_step']:>13.1f}{d['rrd_kb_per_step']:>12.1f}")
     print("(core @20 Hz: CPU seconds per second of a 20 Hz run, > 1 means one core cannot keep up)")
@@ -205,7 +206,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fleet-links", action="store_true", help="with --fleet: two LinkTelemetry per agent-step too")
     p.add_argument("--fleet-only", action="store_true", help="only the --fleet case")
     p.add_argument("--fleet-variants", default="accept,fleet,agents",
-                   help="with --fleet: which of accept (the baseline, always run), fleet, agents")
+                   help="with --fleet: which of accept (the baseline, always run), fleet, fleet/N (--fleet-every N), "
+                        "agents")
     args = p.parse_args(argv)
     if args.fleet_only:
         if not args.fleet:

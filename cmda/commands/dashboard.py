@@ -59,6 +59,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="fleet view: agents whose own panels are always logged (comma-separated ids)")
     p.add_argument("--focus-max", type=int, default=32, metavar="N",
                    help="fleet view: at most N agents detailed (the named ones, then the worst by tracking error)")
+    p.add_argument("--fleet-every", type=int, default=1, metavar="N",
+                   help="fleet view: a fleet row every N steps; the other steps of unfocused agents are only "
+                        "counted from their header, not decoded (cheaper for large fleets)")
     p.add_argument("--until-done", action="store_true",
                    help="stop by itself once the run is over (its coordinator has left), or when no coordinator "
                         "appears within --wait-link S; exit 1 if no telemetry arrived")
@@ -137,7 +140,7 @@ def run(args: argparse.Namespace) -> int:
                              on_ready=ready, token=keys.alive(rid, "dashboard", node), grpc_port=args.grpc_port,
                              web_port=args.web_port, flush_every=args.flush_every, signals=signals,
                              view=args.view, focus=[a for a in args.focus.split(",") if a],
-                             focus_max=args.focus_max)
+                             focus_max=args.focus_max, fleet_every=args.fleet_every)
     finally:
         transport.close()
         for s, h in old.items():
@@ -147,7 +150,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"dashboard: {why[0]}; stopping", flush=True)
     print(f"dashboard: stopped after {time.monotonic() - t0:.1f} s: received={dash.received} "
           f"dropped={dash.dropped} ignored={dash.ignored} overflow={dash.overflow} "
-          f"samples={dash.samples} agents={dash.agents}" + (f" rrd={dash.rrd_path}" if dash.rrd_path else ""),
+          f"samples={dash.samples} agents={dash.agents}" + (f" rrd={dash.rrd_path}" if dash.rrd_path else "")
+          + (f" sampled_out={dash.sampled_out}" if dash.sampled_out else ""),
           flush=True)
     if dash.rejected:
         print(f"dashboard: dropped per reason: {dash.rejected} (last: {dash.last_error})", flush=True)

@@ -31,10 +31,20 @@ import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any
 
+from cmda.dashboard import peek as peek_mod
 from cmda.dashboard.blueprint import build_blueprint, series_style, text_document
 from cmda.dashboard.coverage import Coverage
 from cmda.dashboard.fleetmap import FLEET_THRESHOLD, Bars, FleetMapper, Focus, Texts
-from cmda.dashboard.mapping import ColumnBatch, Document, Layout, LogLine, Output, SeriesStyle, TelemetryMapper
+from cmda.dashboard.mapping import (
+    ColumnBatch,
+    Document,
+    Layout,
+    LogLine,
+    Output,
+    SeriesStyle,
+    TelemetryMapper,
+)
+from cmda.dashboard.peek import peek
 from cmda.dashboard.sinks import MODES, NullRecording, Recording, RerunRecording
 from cmda.scenario.experiment import Signals
 from cmda.wire import keys, validate
@@ -49,6 +59,7 @@ _ROWS: dict[type, tuple[str, Callable[[Any], str]]] = {
     msg.CoordinatorTelemetry: ("coordinator", lambda m: m.agent),
     msg.LinkTelemetry: ("link", lambda m: m.link.partition("/")[0]),
 }
+_PEEKED = {peek_mod.AGENT: "agent", peek_mod.COORDINATOR: "coordinator", peek_mod.LINK: "link"}  # type id -> kind
 # telemetry kind -> (the message type it carries, its sender: "key" = the key's last chunk, None = not checked)
 KINDS: dict[str, tuple[type, str | None]] = {
     "agent": (msg.AgentTelemetry, "key"), "agent_info": (msg.AgentInfo, "key"), "event": (msg.Event, "key"),
@@ -78,13 +89,17 @@ class Dashboard:
                  agent_ids: Sequence[str] = (), flush_every: int = 256, max_latency_s: float = 0.5,
                  bind_ip: str = "127.0.0.1", web_viewer: bool = True, quiet: bool = False,
                  signals: Mapping[str, Signals] | None = None, notebook: Any = None, view: str = "auto",
-                 focus: Sequence[str] = (), focus_max: int = 32, fleet_threshold: int = FLEET_THRESHOLD):
+                 focus: Sequence[str] = (), focus_max: int = 32, fleet_threshold: int = FLEET_THRESHOLD,
+                 fleet_every: int = 1):
         if mode not in (*MODES, "notebook"):
             raise ValueError(f"mode: expected one of {(*MODES, 'notebook')}, got {mode!r}")
         if view not in VIEWS:
             raise ValueError(f"view: expected one of {VIEWS}, got {view!r}")
         self.view, self.fleet_threshold = view, int(fleet_threshold)
         self._focus, self._focus_max = tuple(focus), int(focus_max)
+        self.fleet_every = max(1, int(fleet_every))  # fleet view: decode unfocused rows of every n-th step only
+        self.sampled_out = 0  # rows accounted for from their header only (fleet_every > 1)
+        self._sizes: dict[tuple[int, str], int] = {}  # (type id, agent) -> payload size of its last decoded row
         self.fleet: FleetMapper | None = None  # the fleet view's mapping, once it is on
         self.run_id, self.application_id = run_id, application_id
         self.flush_every, self.max_latency_s = max(1, int(flush_every)), float(max_latency_s)
@@ -138,7 +153,8 @@ class Dashboard:
 
     def _start_fleet(self, detailed: Iterable[str]) -> None:
         """The fleet view on: the named agents and ``detailed`` (those already shown) keep their panels."""
-        self.fleet = FleetMapper(self.run_id, focus=(*self._focus, *detailed), focus_max=self._focus_max)
+        self.fleet = FleetMapper(self.run_id, focus=(*self._focus, *detailed), focus_max=self._focus_max,
+                                 every=self.fleet_every)
 
     def _blueprint(self, agents: Iterable[str]) -> Any:
         return build_blueprint(agents, self.signals, fleet=self.fleet is not None)
@@ -150,7 +166,8 @@ class Dashboard:
     def summary(self) -> dict[str, Any]:
         """The closing report as JSON data: the counters and, per agent, :meth:`Coverage.summary`."""
         return {"run_id": self.run_id, "mode": self.mode, "rrd": self.rrd_path, "received": self.received,
-                "dropped": self.dropped, "rejected": dict(self.rejected), "ignored": self.ignored,
+                "sampled_out": self.sampled_out, "dropped": self.dropped, "rejected": dict(self.rejected),
+                "ignored": self.ignored,
                 "overflow": self.overflow, "samples": dict(self.samples), "events": self.coverage.events,
                 "agents": self.coverage.summary()}
 
@@ -159,6 +176,8 @@ class Dashboard:
         self.received += 1
         if self._closed:
             self.ignored += 1
+            return
+        if self.fleet is not None and self.fleet_every > 1 and self._sampled_out(key, payload):
             return
         expect, sender, ours = _expectation(self.run_id, key)
         try:
@@ -176,6 +195,8 @@ class Dashboard:
         try:
             fleet = self.fleet
             row = _ROWS.get(type(m)) if fleet is not None else None
+            if row is not None and self.fleet_every > 1:  # (type id, agent or link) as _sampled_out reads it
+                self._sizes[(m.TYPE_ID, m.link if isinstance(m, msg.LinkTelemetry) else row[1](m))] = len(payload)
             if row is not None and not fleet.detailed(row[1](m)):  # type: ignore[union-attr]
                 # the fleet view: aggregated, not detailed (a row of this run: accept() checked the run id)
                 fleet.add(m)  # type: ignore[union-attr]
@@ -204,6 +225,38 @@ class Dashboard:
             self._drop("invalid", f"{key}: {type(exc).__name__}: {exc}")
             return
         self.tick()
+
+    def _sampled_out(self, key: str, payload: bytes) -> bool:
+        """Fleet view, ``fleet_every > 1``: an unfocused agent's row of a step between two samples is only
+        accounted for (from its header: :mod:`cmda.dashboard.peek`); anything unusual is left to ``accept``."""
+        head = peek(payload, self.run_id)
+        if head is None or head[2] % self.fleet_every == 0:
+            return False
+        tid, sender, step, extra = head
+        parts = key.split("/")
+        if len(parts) != 5 or parts[1] != self.run_id or parts[3] != _PEEKED.get(tid):
+            return False
+        if tid == peek_mod.AGENT:
+            agent = sender
+            if sender != parts[4]:
+                return False
+        elif tid == peek_mod.COORDINATOR:
+            agent = extra
+            if sender != keys.COORDINATOR or not agent:
+                return False
+        else:
+            agent = extra.partition("/")[0]
+        # an agent's rows have one size (fixed shapes and names): a row of another size is decoded (and checked)
+        size = self._sizes.get((tid, extra if tid == peek_mod.LINK else agent))
+        if size != len(payload) or self.fleet.detailed(agent):  # type: ignore[union-attr]
+            return False
+        kind = parts[3]
+        self.mapper.samples[kind] = self.mapper.samples.get(kind, 0) + 1
+        self.sampled_out += 1
+        for note in self.coverage.add_row(kind, agent, step):
+            self._say(note.text.removeprefix("[dashboard] "))
+            self.recording.log_event(note)
+        return True
 
     def tick(self) -> None:
         """Flush if the oldest buffered row is older than ``max_latency_s`` (call it when idle)."""

@@ -70,16 +70,12 @@ class Coverage:
     def add(self, m: object) -> list[LogLine]:
         """Account for one decoded message of this run; the notes (late attach, no AgentInfo) it causes."""
         if isinstance(m, msg.AgentTelemetry):
-            a = entity_name(m.header.sender)
-            st = self._get(a)
-            step = int(m.header.step)
-            if st.agent.add(step):
-                return self._first_row(a, st, step)
+            return self.add_row("agent", m.header.sender, m.header.step)
         elif isinstance(m, msg.CoordinatorTelemetry):
             if m.agent:
-                self._get(m.agent).coordinator.add(int(m.header.step))
+                self.add_row("coordinator", m.agent, m.header.step)
         elif isinstance(m, msg.LinkTelemetry):
-            self._get(m.link.partition("/")[0]).link += 1
+            self.add_row("link", m.link.partition("/")[0], m.header.step)
         elif isinstance(m, msg.AgentInfo):
             st = self._get(m.header.sender)
             if st.info_step is None:
@@ -88,6 +84,20 @@ class Coverage:
             self._get(m.agent).design = True
         elif isinstance(m, msg.Event):
             self.events += 1
+        return []
+
+    def add_row(self, kind: str, agent: str, step: int) -> list[LogLine]:
+        """One ``agent``, ``coordinator`` or ``link`` row of ``agent`` at ``step`` (also one known from its
+        header only: the fleet view's sampling, :mod:`cmda.dashboard.peek`); the notes it causes."""
+        a = entity_name(agent)
+        st = self._get(a)
+        if kind == "agent":
+            if st.agent.add(int(step)):
+                return self._first_row(a, st, int(step))
+        elif kind == "coordinator":
+            st.coordinator.add(int(step))
+        elif kind == "link":
+            st.link += 1
         return []
 
     def _first_row(self, a: str, st: _Agent, step: int) -> list[LogLine]:

@@ -7,6 +7,8 @@ time) and closes a fleet step when the first ``AgentTelemetry`` of a later step 
 step ``s`` is the distribution over agents of each one's latest value at that moment (an agent that
 has not reported step ``s`` yet counts with its previous value). A feed with one message per tick for
 all agents would call :meth:`FleetAggregator.observe` with vectors and :meth:`close_step` itself.
+With ``every = k`` the rows are made at the steps that are multiples of ``k`` only (the dashboard then
+decodes the unfocused agents' rows of those steps only: ``Dashboard(fleet_every=k)``).
 
 Outputs (for :mod:`cmda.dashboard.app`, like :mod:`cmda.dashboard.mapping`'s):
 
@@ -72,11 +74,12 @@ class FleetMapper:
     """One run's telemetry -> the fleet entities (module doc). ``focus``: agents always detailed."""
 
     def __init__(self, run_id: str, *, focus: Iterable[str] = (), focus_worst: int = 3, focus_max: int = 32,
-                 worst_k: int = 8, hist_every: int = 10, bins: int = 20, flush_every: int = 64):
+                 worst_k: int = 8, hist_every: int = 10, bins: int = 20, flush_every: int = 64, every: int = 1):
         self.run_id = run_id
         self.agg = FleetAggregator(METRICS, bins=bins, worst_k=worst_k, hist_every=hist_every)
         self.focus_worst, self.focus_max = int(focus_worst), max(0, int(focus_max))
         self.flush_every = max(1, int(flush_every))
+        self.every = max(1, int(every))           # a fleet row at the steps that are multiples of this
         self.focus: set[str] = {entity_name(a) for a in focus}
         self._open: int | None = None          # the fleet step being filled
         self._dt: float | None = None
@@ -107,7 +110,8 @@ class FleetMapper:
             if self._open is None:
                 self._open = step
             elif step > self._open:
-                self.close_step(self._open)
+                if self._open % self.every == 0:
+                    self.close_step(self._open)
                 self._open = step
             x, ref = m.x.ravel().tolist(), m.x_ref.ravel().tolist()
             agg.observe_agent(entity_name(hdr.sender), (
@@ -145,9 +149,9 @@ class FleetMapper:
 
     def finish(self) -> None:
         """Close the open step (at the end of the stream)."""
-        if self._open is not None:
+        if self._open is not None and self._open % self.every == 0:
             self.close_step(self._open)
-            self._open = None
+        self._open = None
 
     def drain(self, force: bool = False) -> list[object]:
         """What is ready, in order (``force``: the buffered fleet rows too; the open step stays open)."""

@@ -116,3 +116,56 @@ def test_auto_switches_to_the_fleet_view_when_one_agent_too_many_appears(tmp_pat
     assert dash.fleet is not None and dash.fleet.focus == set(agents[: FLEET_THRESHOLD + 1])
     assert sorted(steps["/fleet/weight_error"]) == list(range(12))
     assert f"/agents/{agents[-1]}/x" not in steps
+
+
+def _values(path: Path, entity: str) -> dict[int, list[float]]:
+    out: dict[int, list[float]] = {}
+    for c in RrdReader(path).store().stream():
+        if c.entity_path == entity and not c.is_static:
+            rb = c.to_record_batch()
+            for s, v in zip(rb.column("step").to_pylist(), rb.column("Scalars:scalars").to_pylist(), strict=True):
+                out[s] = v
+    return out
+
+
+@pytest.mark.timeout(120)
+def test_peek_reads_the_header_of_rows_and_nothing_else() -> None:
+    from cmda.dashboard import peek
+    from cmda.wire import codec
+
+    assert peek.USABLE
+    items = fixture.per_step("fl", ["a3"], 42)
+    got = [peek.peek(p, "fl") for _, p in items]
+    assert got == [(peek.AGENT, "a3", 42, ""), (peek.COORDINATOR, "coordinator", 42, "a3"),
+                   (peek.LINK, "coordinator", 42, "a3/up"), (peek.LINK, "coordinator", 42, "a3/down")]
+    assert [peek.peek(p, "other") for _, p in items] == [None] * 4
+    info = fixture.preamble("fl", ["a3"])[0][1]
+    assert peek.peek(info, "fl") is None  # not a row
+    whole = items[1][1]
+    for bad in (b"", b"CM", whole[:20], whole[:55], b"XX" + whole[2:], whole[:3] + b"\x09" + whole[4:]):
+        assert peek.peek(bad, "fl") is None, bad  # the header (and the agent string) must be whole
+    assert codec.decode(whole).header.step == 42
+    assert peek.peek(whole[:-3], "fl") == got[1]  # the body is not read: the dashboard compares sizes (below)
+
+
+@pytest.mark.timeout(120)
+def test_fleet_every_n_decodes_the_sampled_steps_only_and_gives_the_same_fleet_rows(tmp_path: Path) -> None:
+    agents = [f"a{i}" for i in range(1, 31)]
+    full = _run(tmp_path / "full.rrd", agents, 40, view="fleet", focus=["a2"], focus_max=1)
+    every = _run(tmp_path / "every.rrd", agents, 40, view="fleet", focus=["a2"], focus_max=1, fleet_every=5)
+    steps = _steps(tmp_path / "every.rrd")
+    assert sorted(steps["/fleet/weight_error"]) == list(range(0, 40, 5))
+    assert sorted(steps["/agents/a2/x"]) == list(range(40))  # a focused agent: every step
+    assert every.sampled_out == 4 * 29 * 32 and every.dropped == 0  # 4 rows x 29 agents x 32 unsampled steps
+    assert every.samples == full.samples and every.coverage.summary() == full.coverage.summary()
+    # a truncated row of a step between two samples is not counted from its header: decoded, it is dropped
+    with Dashboard("fl", mode="save", rrd_path=str(tmp_path / "bad.rrd"), quiet=True, view="fleet",
+                   fleet_every=5) as bad:
+        for key, payload in fixture.synthetic_stream("fl", agents, 3):
+            bad.handle(key, payload)
+        key, payload = fixture.per_step("fl", agents, 3)[0]
+        bad.handle(key, payload[:-3])
+    assert bad.dropped == 1 and bad.sampled_out == 4 * len(agents) * 2  # steps 1 and 2, not the truncated one
+    for m in METRICS:
+        a, b = _values(tmp_path / "full.rrd", f"/fleet/{m}"), _values(tmp_path / "every.rrd", f"/fleet/{m}")
+        assert {k: a[k] for k in b} == b, m  # the sampled steps' rows are those of the full stream
