@@ -289,24 +289,36 @@ def _run(experiment: Experiment, *, out: str | Path | None, transport: str, adap
 def sweep(experiment: Experiment, *, loss: Sequence[float] = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5),
           burst: Sequence[float] = (), burst_loss: float = 0.2, outage: Sequence[int] = (),
           policy: Sequence[str] = ("buffer", "hold", "zero"), seeds: int = 20, compare: bool = False,
-          steps: int | None = None, jobs: int | None = None) -> pandas.DataFrame:
+          steps: int | None = None, jobs: int | None = None, executor: Literal["local", "dask"] = "local",
+          scheduler: str | None = None) -> pandas.DataFrame:
     """The intermittent-channel study of ``cmda sweep``: one row per run, the columns of ``sweep.csv``.
 
     ``loss``: Bernoulli loss rates on both links; ``burst``: mean burst lengths at ``burst_loss``;
-    ``outage``: blackout lengths in steps; ``policy``: ``buffer`` | ``hold`` | ``zero``;
-    ``seeds``: the scenario seed + 0..seeds-1 per point; ``jobs``: worker processes (default 1).
+    ``outage``: blackout lengths in steps; ``policy``: ``buffer`` | ``buffer-open`` | ``feedback`` |
+    ``hold`` | ``zero``; ``seeds``: the scenario seed + 0..seeds-1 per point;
+    ``executor``: ``"local"`` (``jobs`` worker processes; default 1: in this process) or ``"dask"``
+    (``cmda[dask]``: the Dask scheduler at ``scheduler``, or a LocalCluster of ``jobs`` processes started
+    and closed here); the table is the same. Each process designs each agent once.
+
+    Raises :class:`ArgumentError` (a ``ValueError``) for a bad argument and :class:`RunError` for a run that
+    failed or a scheduler that cannot be reached (one line, ``exit_status`` 2).
     """
     import pandas as pd
 
-    from cmda.harness.sweep import POLICIES, SweepFailed, build_grid, columns, make_rows, run_tasks
+    from cmda.harness.sweep import POLICIES, SweepFailed, build_grid, columns, make_rows
+    from cmda.harness.sweep_exec import EXECUTORS, ExecutorError, run_tasks
 
     bad = [p for p in policy if p not in POLICIES]
     if bad:
-        raise ValueError(f"policy: expected a subset of {', '.join(POLICIES)}, got {bad[0]!r}")
+        raise ArgumentError("policy", f"expected a subset of {', '.join(POLICIES)}, got {bad[0]!r}")
     if not (loss or burst or outage):
-        raise ValueError("loss/burst/outage: expected at least one sweep, got none")
+        raise ArgumentError("loss/burst/outage", "expected at least one sweep, got none")
     if int(seeds) < 1:
-        raise ValueError(f"seeds: expected >= 1, got {seeds}")
+        raise ArgumentError("seeds", f"expected >= 1, got {seeds}")
+    if executor not in EXECUTORS:
+        raise ArgumentError("executor", f"expected one of {', '.join(map(repr, EXECUTORS))}, got {executor!r}")
+    if scheduler is not None and executor != "dask":
+        raise ArgumentError("scheduler", f"expected with executor='dask', got executor={executor!r}")
     grid = build_grid(experiment.data, losses=sorted(set(map(float, loss))), bursts=sorted(set(map(float, burst))),
                       burst_loss=float(burst_loss), outages=sorted(set(map(int, outage))),
                       policies=list(dict.fromkeys(policy)), seeds=int(seeds),
@@ -315,8 +327,10 @@ def sweep(experiment: Experiment, *, loss: Sequence[float] = (0.0, 0.1, 0.2, 0.3
     for t in tasks:  # every variant is valid before anything runs (the same error as a file)
         Experiment(t.data, source=experiment.source)
     try:
-        results = run_tasks(tasks, int(jobs or 1), quiet=True)
+        results = run_tasks(tasks, int(jobs or 1), executor=executor, scheduler=scheduler, quiet=True)
     except SweepFailed as exc:
         raise RunError(str(exc)) from None
+    except ExecutorError as exc:  # its text names the CLI's flags: --scheduler ADDRESS is scheduler ADDRESS
+        raise RunError(str(exc).removeprefix("--"), exit_status=2) from None
     ids = experiment.agent_ids
     return pd.DataFrame(make_rows(grid, results, ids), columns=columns(ids))

@@ -28,14 +28,14 @@ from cmda.harness.sweep import (
     csv_bytes,
     describe,
     make_rows,
-    run_tasks,
 )
+from cmda.harness.sweep_exec import EXECUTORS, ExecutorError, run_tasks
 from cmda.harness.sweep_plots import print_table, write_plots
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.description = ("Run a scenario over a grid of emulated channels (in-process, lockstep, worker processes) and "
-                     "write sweep.csv, summary.json and plots.")
+    p.description = ("Run a scenario over a grid of emulated channels (in-process, lockstep runs on local worker "
+                     "processes or a Dask cluster) and write sweep.csv, summary.json and plots.")
     p.add_argument("scenario")
     p.add_argument("--loss", default=DEFAULT_LOSS, metavar="P,P,..",
                    help=f"Bernoulli loss rates on both links (default {DEFAULT_LOSS}; 'none': no loss sweep)")
@@ -51,7 +51,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"blackout lengths in steps on both links, from step {OUTAGE_START_STEP} (0: none)")
     p.add_argument("--compare", action="store_true", help="also run the baseline (no adaptation) for every point")
     p.add_argument("--steps", type=int, metavar="N", help="steps per run (default: the scenario's)")
-    p.add_argument("--jobs", metavar="J", help="worker processes (default: the number of CPUs)")
+    p.add_argument("--jobs", metavar="J", help="worker processes, local or of the Dask LocalCluster "
+                                               "(default: the number of CPUs)")
+    p.add_argument("--executor", default="local", choices=EXECUTORS,
+                   help="where the runs run: local worker processes (default) or a Dask cluster "
+                        "(needs cmda[dask]; without --scheduler a LocalCluster of --jobs processes)")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="with --executor dask: the address of a running Dask scheduler (tcp://host:8786), "
+                        "whose workers have cmda installed")
     p.add_argument("--out", metavar="DIR", help="output directory (default runs/sweep-<scenario>-<time>/)")
     p.add_argument("--quiet", action="store_true", help="no progress bar, no grid summary on stderr")
 
@@ -115,7 +122,12 @@ def parse_flags(args: argparse.Namespace) -> dict[str, Any]:
     steps = _int(args.steps, "--steps", 1) if args.steps is not None else None
     if not (losses or bursts or outages):
         raise CliError("--loss/--burst/--outage: expected at least one sweep, got none")
-    return {"losses": losses, "bursts": bursts, "burst_loss": burst_loss, "outages": outages, "policies": policies,
+    executor = getattr(args, "executor", "local")
+    scheduler = getattr(args, "scheduler", None)
+    if scheduler is not None and executor != "dask":
+        raise CliError(f"--scheduler: expected with --executor dask, got --executor {executor}")
+    return {"executor": executor, "scheduler": scheduler,
+            "losses": losses, "bursts": bursts, "burst_loss": burst_loss, "outages": outages, "policies": policies,
             "seeds": seeds, "jobs": jobs, "steps": steps,
             "modes": ["adaptive", "baseline"] if args.compare else ["adaptive"]}
 
@@ -154,8 +166,11 @@ def run(args: argparse.Namespace) -> int:
         except ScenarioError as exc:
             raise CliError(f"sweep variant ({describe(t.data, t.adapt)}): {exc}") from None
     if not args.quiet:
-        print(f"cmda sweep: {exp.name}: {len(grid.points)} runs in the grid, {len(tasks)} distinct, "
-              f"{min(flags['jobs'], len(tasks))} worker(s)", file=sys.stderr)
+        where = (f"{min(flags['jobs'], len(tasks))} local worker(s)" if flags["executor"] == "local" else
+                 f"the Dask scheduler at {flags['scheduler']}" if flags["scheduler"] else
+                 f"a Dask LocalCluster of {flags['jobs']} worker(s)")
+        print(f"cmda sweep: {exp.name}: {len(grid.points)} runs in the grid, {len(tasks)} distinct, on {where}",
+              file=sys.stderr)
     work = out.with_name(out.name + ".partial")
     if work.exists():
         shutil.rmtree(work)
@@ -163,8 +178,9 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     try:
         try:
-            results = run_tasks(tasks, flags["jobs"], quiet=args.quiet)
-        except SweepFailed as exc:
+            results = run_tasks(tasks, flags["jobs"], executor=flags["executor"], scheduler=flags["scheduler"],
+                                quiet=args.quiet)
+        except (SweepFailed, ExecutorError) as exc:
             raise CliError(str(exc)) from None
         agent_ids = [a.id for a in exp.agents]
         rows = make_rows(grid, results, agent_ids)

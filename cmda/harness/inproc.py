@@ -28,11 +28,13 @@ class InprocRun:
 def run_inproc(exp: Experiment, run_id: str, *, adapt: bool = True, steps: int | None = None,
                observer: Callable[[str, bytes], None] | None = None,
                progress: Callable[[int], None] | None = None, replay_links: Path | None = None,
-               designs: Mapping[str, AgentDesign] | None = None) -> InprocRun:
+               designs: Mapping[str, AgentDesign] | None = None, unobserved: bool = False) -> InprocRun:
     """Lockstep on one bus: deliver one message, let every node handle what it was given (``poll``),
     until nothing is left to deliver. One message at a time keeps the order of the bus the order in
-    which the nodes act, so a run is reproducible bit for bit."""
-    bus = InprocBus()
+    which the nodes act, so a run is reproducible bit for bit. What no node and no ``observer``
+    subscribes to (the telemetry of a run without a dashboard) is dropped when it is published
+    (``unobserved=True``: queued and delivered to nobody, as before; the trajectories are the same)."""
+    bus = InprocBus(drop_unobserved=not unobserved)
     if observer is not None:
         InprocTransport(bus, "observer").subscribe(keys.all_telemetry(run_id), observer)
     from cmda.transport.emulated import agent_uplink, coordinator_downlinks

@@ -23,8 +23,10 @@ For every point of the grid the scenario's YAML data is copied and changed in th
 Sweeps: ``--loss`` (Bernoulli, L = 1), ``--burst`` (mean burst L at loss ``--burst-loss``) and
 ``--outage`` (blackouts of L steps starting at step 20). Identical variants (e.g. the burst sweep's
 L = 1 and the loss sweep at the same rate) are run once. Each run is an in-process lockstep run
-(:func:`cmda.harness.inproc.run_inproc`) in a ``spawn`` worker pool; only YAML dicts cross the process
-boundary. Per run also the plan and prediction errors of :mod:`cmda.harness.channel_metrics`. Outputs:
+(:mod:`cmda.harness.sweep_run`: the agents' designs computed once per worker process, no telemetry)
+on an executor (:mod:`cmda.harness.sweep_exec`: local ``spawn`` worker processes by default, or a
+Dask cluster); only YAML dicts cross the process boundary. Per run also the plan and prediction
+errors of :mod:`cmda.harness.channel_metrics`. Outputs:
 ``sweep.csv`` (one row per run), ``summary.json`` (medians / quartiles per grid point,
 ``longest_outage_survived``) and ``cost_vs_loss.png``, ``cost_vs_burst.png``,
 ``outage.png``.
@@ -37,8 +39,6 @@ import csv
 import io
 import json
 import math
-import sys
-import time
 from dataclasses import dataclass, field
 from typing import Any, Iterable
 
@@ -163,114 +163,6 @@ def build_grid(data: dict[str, Any], *, losses: Iterable[float] = (), bursts: It
     return grid
 
 
-# --------------------------------------------------------------------------- one run (worker side)
-
-
-def run_metrics(data: dict[str, Any], *, adapt: bool = True, steps: int | None = None,
-                run_id: str = "sweep") -> dict[str, Any]:
-    """Run one variant in-process and reduce it to the sweep's numbers (no files written)."""
-    import numpy as np
-
-    from cmda.harness import report
-    from cmda.harness.channel_metrics import plan_errors
-    from cmda.harness.inproc import RunFailed, run_inproc
-    from cmda.scenario.load import parse_experiment
-
-    t0 = time.perf_counter()
-    exp = parse_experiment(data, f"<sweep {run_id}>")
-    run = run_inproc(exp, run_id, adapt=adapt, steps=steps)
-    c_arr, c_meta = run.coordinator.arrays(), run.coordinator.counters()
-    if c_meta.get("failed"):
-        raise RunFailed(c_meta["failed"])
-    agents = {a.sender: (a.arrays(), a.counters()) for a in run.agents}
-    errors = plan_errors(exp, {aid: arr for aid, (arr, _) in agents.items()})
-    traj = report.merge(exp, c_arr, agents)
-    mode = "adaptive" if adapt else "baseline"
-    met = report.build_metrics(exp, mode, "inproc", "lockstep", traj, c_meta, agents)
-    per = met["agents"]
-    ratios, state_cost = {}, {}
-    for a in exp.agents:
-        Q = a.mpc.Q
-        x, xr = traj[f"{a.id}/x"], traj[f"{a.id}/x_ref"]
-        ex = x[: traj[f"{a.id}/u"].shape[0]] - xr[: traj[f"{a.id}/u"].shape[0]]
-        state_cost[a.id] = float(np.einsum("ti,ij,tj->", ex, Q, ex))
-        scale = float(np.linalg.norm(a.x0 - a.x_e))
-        ratios[a.id] = per[a.id]["final_error"] / scale if scale > 0 else per[a.id]["final_error"]
-    out: dict[str, Any] = {
-        "cost": float(sum(m["cost"] for m in per.values())),
-        "state_cost": float(sum(state_cost.values())),
-        "tracking_iae": float(sum(m["tracking_iae"] for m in per.values())),
-        "tail_rms": (float("nan") if any(m["tail_rms"] is None for m in per.values())  # shorter than the tail window
-                     else float(max(m["tail_rms"] for m in per.values()))),
-        "final_error": float(max(m["final_error"] for m in per.values())),
-        "final_error_ratio": float(max(ratios.values())),
-        "max_state_violation": float(max(m["max_state_violation"] for m in per.values())),
-        "max_input_violation": float(max(m["max_input_violation"] for m in per.values())),
-    }
-    for k in ("commands_missed", "observations_missed", "plan_steps", "fallback_steps", "mpc_failures"):
-        out[k] = int(sum(m.get(k, 0) for m in per.values()))
-    for direction in ("up", "down"):
-        sent = dropped = 0
-        for lk in met.get("links", {}).values():
-            c = lk.get(direction) or {}
-            sent += int(c.get("sent", 0))
-            dropped += int(c.get("dropped", 0))
-        out[f"loss_{direction}"] = dropped / sent if sent else 0.0
-    out.update(errors)
-    out["within_x"] = out["max_state_violation"] == 0.0
-    out["converged"] = out["final_error_ratio"] < CONVERGED_FRACTION
-    out["agent_cost"] = {aid: float(m["cost"]) for aid, m in per.items()}
-    out["wall_s"] = time.perf_counter() - t0
-    return out
-
-
-def _run_task(task: Task) -> tuple[str, dict[str, Any] | None, str | None]:
-    """Pool worker: never raises (the error text travels back instead of an exception object)."""
-    try:
-        return task.key, run_metrics(task.data, adapt=task.adapt, steps=task.steps, run_id=task.run_id), None
-    except Exception as exc:  # noqa: BLE001 - reported by the parent (Ctrl-C propagates as usual)
-        return task.key, None, f"{type(exc).__name__}: {exc}"
-
-
-def run_tasks(tasks: list[Task], jobs: int, *, quiet: bool = True) -> dict[str, dict[str, Any]]:
-    """Run every task (``jobs`` spawn workers; ``jobs == 1``: in this process).
-
-    Raises :class:`SweepFailed` on the first failure.
-    """
-    results: dict[str, dict[str, Any]] = {}
-    bar = None
-    if not quiet:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(tasks), desc="sweep", unit="run", file=sys.stderr, dynamic_ncols=True)
-
-    def take(item: tuple[str, dict[str, Any] | None, str | None]) -> None:
-        key, res, err = item
-        if err is not None:
-            t = next(t for t in tasks if t.key == key)
-            d = t.data
-            raise SweepFailed(f"run failed ({describe(d, t.adapt)}): {err}")
-        results[key] = res
-        if bar is not None:
-            bar.update(1)
-
-    try:
-        if jobs <= 1 or len(tasks) <= 1:
-            for t in tasks:
-                take(_run_task(t))
-        else:
-            import multiprocessing as mp
-
-            ctx = mp.get_context("spawn")
-            with ctx.Pool(processes=min(jobs, len(tasks))) as pool:
-                for item in pool.imap_unordered(_run_task, tasks, chunksize=1):
-                    take(item)
-    finally:
-        if bar is not None:
-            bar.close()
-    return results
-
-
 def describe(d: dict[str, Any], adapt: bool) -> str:
     up = d["links"]["default"]["up"]
     rt = d["runtime"]
@@ -383,7 +275,8 @@ def build_summary(exp, source: str, flags: dict[str, Any], rows: list[dict[str, 
                  "outage": flags["outages"], "outage_start_step": OUTAGE_START_STEP,
                  "policy": flags["policies"], "modes": flags["modes"], "seeds": flags["seeds"]},
         "policies": {p: POLICIES[p] for p in flags["policies"]},
-        "runs": len(rows), "distinct_runs": n_tasks, "jobs": flags["jobs"], "wall_s": wall_s,
+        "runs": len(rows), "distinct_runs": n_tasks, "jobs": flags["jobs"],
+        "executor": flags.get("executor", "local"), "wall_s": wall_s,
         "survival_criterion": (f"every seed: max_state_violation == 0 (within X at every step) and, for every "
                                f"agent, final_error < {CONVERGED_FRACTION:g} * ||x0 - x_e|| (converged)"),
     }

@@ -1,6 +1,10 @@
 """In-process transport: a deterministic FIFO bus for single-process runs and tests.
 
-``publish`` queues, :meth:`InprocBus.pump` delivers in FIFO order on the caller's thread.
+``publish`` queues, :meth:`InprocBus.pump` delivers in FIFO order on the caller's thread. A bus made with
+``drop_unobserved=True`` drops at once what no subscription matches when it is published (as Zenoh does
+with a publication nobody subscribes to), so unobserved telemetry costs no delivery (counted in
+``unobserved``); every subscription must then exist before the first publication, as in
+:func:`cmda.harness.inproc.run_inproc`.
 """
 
 from __future__ import annotations
@@ -15,14 +19,33 @@ from cmda.wire import keys
 class InprocBus:
     """A FIFO message bus shared by the in-process transports of one run."""
 
-    def __init__(self) -> None:
+    def __init__(self, *, drop_unobserved: bool = False) -> None:
         self._queue: collections.deque[tuple[str, bytes]] = collections.deque()
         self._subs: list[tuple[str, Callback]] = []
         self._tokens: set[str] = set()
         self._watches: list[tuple[str, LiveCallback]] = []
         self.delivered = 0
+        self.drop_unobserved = bool(drop_unobserved)
+        self.unobserved = 0  # publications dropped because no subscription matched (drop_unobserved)
+        self._routes: dict[str, tuple[Callback, ...]] = {}  # key -> its subscribers' callbacks, in order
+
+    def subscribe(self, pattern: str, callback: Callback) -> tuple[str, Callback]:
+        entry = (pattern, callback)
+        self._subs.append(entry)
+        self._routes.clear()
+        return entry
+
+    def _route(self, key: str) -> tuple[Callback, ...]:
+        """The callbacks of the subscriptions matching ``key`` (a run has a few dozen keys: matched once)."""
+        route = self._routes.get(key)
+        if route is None:
+            route = self._routes[key] = tuple(cb for pattern, cb in self._subs if keys.matches(pattern, key))
+        return route
 
     def publish(self, key: str, payload: bytes) -> None:
+        if self.drop_unobserved and not self._route(key):
+            self.unobserved += 1
+            return
         self._queue.append((key, payload))
 
     def pump(self, limit: int | None = None) -> int:
@@ -30,9 +53,8 @@ class InprocBus:
         n = 0
         while self._queue and (limit is None or n < limit):
             key, payload = self._queue.popleft()
-            for pattern, cb in list(self._subs):
-                if keys.matches(pattern, key):
-                    cb(key, payload)
+            for cb in self._route(key):
+                cb(key, payload)
             n += 1
         self.delivered += n
         return n
@@ -53,9 +75,7 @@ class InprocTransport(Transport):
         self.bus.publish(key, payload)
 
     def subscribe(self, pattern: str, callback: Callback) -> Any:
-        entry = (pattern, callback)
-        self.bus._subs.append(entry)
-        return entry
+        return self.bus.subscribe(pattern, callback)
 
     def declare_token(self, key: str) -> Any:
         self._mine.append(key)

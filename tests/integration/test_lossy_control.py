@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 import yaml
 
-from cmda.harness import report, sweep
+from cmda.harness import report, sweep, sweep_run
 from cmda.harness.inproc import run_inproc
 from cmda.scenario.load import parse_experiment
 
@@ -88,7 +88,7 @@ def test_the_open_loop_buffer_loses_to_hold_only_through_the_model_mismatch(data
     cost = {}
     for name, d0 in (("paper", data), ("exact", exact)):
         for policy in ("buffer", "buffer-open", "hold"):
-            cost[name, policy] = [sweep.run_metrics(sweep.variant_data(d0, loss=0.0, policy=policy, seed_offset=k))
+            cost[name, policy] = [sweep_run.run_metrics(sweep.variant_data(d0, loss=0.0, policy=policy, seed_offset=k))
                                   for k in range(2)]
     for k in range(2):
         paper = {p: cost["paper", p][k]["cost"] for p in ("buffer", "buffer-open", "hold")}
@@ -117,7 +117,7 @@ def test_buffered_plan_beats_hold_and_zero_on_cost(data):
     state: dict[str, list[float]] = {}
     lost: dict[str, list[tuple[float, float]]] = {}
     for policy in ("buffer", "hold", "zero"):
-        rs = [sweep.run_metrics(sweep.variant_data(data, loss=0.3, burst=8, policy=policy, seed_offset=k))
+        rs = [sweep_run.run_metrics(sweep.variant_data(data, loss=0.3, burst=8, policy=policy, seed_offset=k))
               for k in seeds]
         cost[policy] = [r["cost"] for r in rs]
         state[policy] = [r["state_cost"] for r in rs]

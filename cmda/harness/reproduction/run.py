@@ -3,7 +3,8 @@
 :func:`reproduce` returns the reproduction.json-shaped dict (``cases`` with their figure series,
 ``designs``, ``study``, ``study_rows``); :func:`claims_of` adds the claims. Work items are small
 picklable tuples; the study's runs are :class:`cmda.harness.sweep.Task` objects, run by
-:func:`cmda.harness.sweep._run_task` (which never raises: errors travel back as text).
+:func:`cmda.harness.sweep_run.run_task` (which never raises: errors travel back as text; each worker
+process designs each agent once).
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import sys
 import time
 from typing import Any, Callable
 
-from cmda.harness import sweep
+from cmda.harness import sweep, sweep_run
 from cmda.harness.reproduction import cases as C
 from cmda.harness.reproduction import design as D
 from cmda.harness.reproduction import study as S
@@ -30,7 +31,7 @@ def _work(item: tuple) -> tuple[tuple, Any, str | None]:
         if kind == "design":
             return item, D.run_design(item[1], bounds=item[2]), None
         if kind == "sweep":
-            key, res, err = sweep._run_task(item[1])
+            key, res, err = sweep_run.run_task(item[1])
             return ("sweep", key), res, err
         raise ValueError(f"unknown work item {kind!r}")
     except Exception as exc:  # noqa: BLE001 - reported by the parent

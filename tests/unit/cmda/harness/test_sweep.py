@@ -13,7 +13,7 @@ import yaml
 
 from cmda import cli
 from cmda.commands import sweep as sweep_cmd
-from cmda.harness import sweep
+from cmda.harness import sweep, sweep_run
 from cmda.scenario.load import parse_experiment
 from netem.config import LinkConfig
 from netem.link import Link
@@ -249,7 +249,7 @@ def test_parse_flags_defaults():
     assert f["losses"] == [0.0, 0.1, 0.2, 0.3, 0.4, 0.5]
     assert f["policies"] == ["buffer", "hold", "zero"]
     assert (f["seeds"], f["bursts"], f["outages"], f["modes"], f["burst_loss"]) == (20, [], [], ["adaptive"], 0.2)
-    assert f["jobs"] >= 1
+    assert f["jobs"] >= 1 and (f["executor"], f["scheduler"]) == ("local", None)
     f = sweep_cmd.parse_flags(ap.parse_args(["x.yaml", "--loss", "none", "--outage", "10,0,10", "--compare"]))
     assert (f["losses"], f["outages"], f["modes"]) == ([], [0, 10], ["adaptive", "baseline"])
 
@@ -258,7 +258,7 @@ def test_a_failed_run_leaves_no_result(monkeypatch, capsys, tmp_path):
     def boom(*a, **k):
         raise RuntimeError("solver exploded")
 
-    monkeypatch.setattr(sweep, "run_metrics", boom)
+    monkeypatch.setattr(sweep_run, "run_metrics", boom)
     out = tmp_path / "o"
     rc = cli.main(["sweep", str(LOSSY), "--loss", "0.1", "--seeds", "1", "--policy", "buffer", "--jobs", "1",
                    "--quiet", "--out", str(out)])
@@ -306,7 +306,7 @@ def test_tiny_real_sweep(tmp_path, capsys, lossy):
     assert "outputs in" in so and "median cost, loss" in so
     # the worker processes give what an in-process run gives (deterministic per seed)
     d = sweep.variant_data(lossy, loss=0.3, policy="zero", seed_offset=1)
-    here = sweep.run_metrics(d, steps=60)
+    here = sweep_run.run_metrics(d, steps=60)
     row = next(r for r in rows if r["sweep"] == "loss" and r["loss"] == "0.3" and r["policy"] == "zero"
                and r["seed"] == "2")
     assert float(row["cost"]) == here["cost"]
