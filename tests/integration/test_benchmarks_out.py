@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-SCRIPTS = ["codec.py", "dashboard_overhead.py", "limits.py", "memory.py", "sweep.py", "throughput.py",
+SCRIPTS = ["check_time.py", "codec.py", "dashboard_overhead.py", "limits.py", "memory.py", "sweep.py", "throughput.py",
            "tls_overhead.py"]
 
 
