@@ -24,7 +24,8 @@ and against exact IPOPT (tol 1e-10, several starts), per CSTR scenario, in 400-s
   warm-started from its own previous result: in how many steps its plan differs (max |du| > 1e-4)
   and whether it is then a better or a worse local solution (NLP objective).
 * Profile (a separate pass, the default's own loop): time in the generated C functions (model,
-  derivatives, condensing), in DAQP, and the rest (Python), per iteration.
+  derivatives, condensing, line search), in DAQP, in the positivity check (LAPACK), in the IPOPT
+  retries, and the rest (Python), per iteration.
 """
 
 from __future__ import annotations
@@ -238,14 +239,17 @@ def replay(log: list[tuple[int, np.ndarray, np.ndarray, Any]], options: dict[str
 
 
 def profile(scen: str, adapt: bool, steps: int, solver: str = "sqp") -> dict[str, Any]:
-    """Where the default's time goes, on its own closed loop: the generated C functions, DAQP, the rest."""
+    """Where the default's time goes, on its own closed loop: the generated C functions (every call,
+    the per-iteration ones the SQP holds as ``_views`` included), DAQP, the positivity check and
+    inertia correction (LAPACK's Cholesky and eigenvalues), the IPOPT retries, the rest (Python)."""
     from coordinator.controller import scenario_mpc
 
     exp, a, des, ref = setup(scen)
     lost = outage_steps(exp)
     mpc = scenario_mpc(des, ref, solver=solver)
     sqp = mpc._sqp  # type: ignore[attr-defined]
-    acc = {"c_functions_s": 0.0, "qp_s": 0.0}
+    keys = ("c_functions", "qp", "positivity", "ipopt")
+    acc = dict.fromkeys(keys, 0.0)
 
     def timed(f: Any, key: str):
         def call(*args: Any, **kw: Any):
@@ -256,20 +260,27 @@ def profile(scen: str, adapt: bool, steps: int, solver: str = "sqp") -> dict[str
                 acc[key] += time.perf_counter() - t0
         return call
 
-    sqp._fn = {k: timed(f, "c_functions_s") for k, f in sqp._fn.items()}
-    sqp._daqp = type("D", (), {"solve": staticmethod(timed(sqp._daqp.solve, "qp_s"))})()
+    sqp._fn = {k: timed(f, "c_functions") for k, f in sqp._fn.items()}
+    sqp._views = {k: timed(f, "c_functions") for k, f in sqp._views.items()}
+    sqp._daqp = type("D", (), {"solve": staticmethod(timed(sqp._daqp.solve, "qp"))})()
+    sqp._positive = timed(sqp._positive, "positivity")
+    if mpc._ipopt is not None:  # type: ignore[attr-defined]
+        mpc._ipopt.solve = timed(mpc._ipopt.solve, "ipopt")  # type: ignore[attr-defined]
     st = loop_state(a, adapt)
     total, its = 0.0, 0
     for t in range(steps):
         o = step(st, t, mpc.solve, a, exp.Gamma, exp.epsilon, lost=lost)
         total += o["ms"] / 1e3
         its += o["res"].iterations
-    other = total - acc["c_functions_s"] - acc["qp_s"]
+    other = total - sum(acc.values())
     it = max(its, 1)
-    return {"scenario": scen, "mode": "adaptive" if adapt else "baseline", "solver": solver, "iterations": its,
-            "ms_per_iteration": 1e3 * total / it, "c_functions_ms_per_iteration": 1e3 * acc["c_functions_s"] / it,
-            "qp_ms_per_iteration": 1e3 * acc["qp_s"] / it, "python_ms_per_iteration": 1e3 * other / it,
-            "share": {"c_functions": acc["c_functions_s"] / total, "qp": acc["qp_s"] / total, "python": other / total}}
+    out: dict[str, Any] = {"scenario": scen, "mode": "adaptive" if adapt else "baseline", "solver": solver,
+                           "iterations": its, "ms_per_iteration": 1e3 * total / it,
+                           "python_ms_per_iteration": 1e3 * other / it}
+    for k in keys:
+        out[f"{k}_ms_per_iteration"] = 1e3 * acc[k] / it
+    out["share"] = {k: acc[k] / total for k in keys} | {"python": other / total}
+    return out
 
 
 def targets_met(runs: list[dict[str, Any]], default: str = "sqp") -> dict[str, Any]:

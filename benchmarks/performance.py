@@ -135,17 +135,18 @@ def md_cstr(c: dict[str, Any]) -> list[str]:
         cells = [f"{p['plans_differ']} / {p['worse_local_solution']} / {p['better_local_solution']} / {p['failures']}"
                  for p in (r["replay"][o] for o in cstr.OPTIONS)]
         L.append(f"| {r['scenario']} {r['mode']} | " + " | ".join(cells) + " |")
-    L += ["", "**Profile of the default (sqp), adaptive loops** (ms per SQP iteration: the generated C functions "
-          "(model, derivatives, condensing data, merit, rollout), DAQP (its Python call included), the rest "
-          "(Python: the condensed Hessian's two matrix products, the positivity check, the line search, the "
-          "retry rule and result)):", "",
-          "| scenario | iterations | ms / iteration | C functions | DAQP | Python |", "|---|---|---|---|---|---|"]
+    L += ["", "**Profile of the default (sqp), adaptive loops** (ms per SQP iteration, share of the solve time: "
+          "the generated C functions (model, derivatives, condensing data, post-QP step and multipliers, line-search "
+          "trials, rollout), DAQP (its Python call included), the positivity check and inertia correction (LAPACK "
+          "Cholesky and eigenvalues), the IPOPT retries, the rest (Python: the condensed Hessian's two matrix "
+          "products, the filter logic, the retry rule and result)):", "",
+          "| scenario | iterations | ms / iteration | C functions | DAQP | positivity | IPOPT retries | Python |",
+          "|---|---|---|---|---|---|---|---|"]
     for p in c["profile"]:
         sh = p["share"]
-        L.append(f"| {p['scenario']} | {p['iterations']} | {p['ms_per_iteration']:.3f} | "
-                 f"{p['c_functions_ms_per_iteration']:.3f} ({sh['c_functions']:.0%}) | "
-                 f"{p['qp_ms_per_iteration']:.3f} ({sh['qp']:.0%}) | {p['python_ms_per_iteration']:.3f} "
-                 f"({sh['python']:.0%}) |")
+        L.append(f"| {p['scenario']} | {p['iterations']} | {p['ms_per_iteration']:.3f} | " + " | ".join(
+            f"{p[k + '_ms_per_iteration']:.3f} ({sh[k]:.0%})" for k in ("c_functions", "qp", "positivity", "ipopt",
+                                                                        "python")) + " |")
     if c.get("targets"):
         L += ["", "**Targets for the default (sqp)** (>= 50x do-mpc median, >= 10x p99, no failure, cost <= best "
               "exact + 0.1 %):", "", "| loop | 50x median | 10x p99 | no failure | cost |", "|---|---|---|---|---|"]

@@ -32,12 +32,14 @@ formulation too) it lands on IPOPT's.
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Any
 
 import casadi as ca
 import numpy as np
 from scipy.linalg.lapack import dpotrf as _dpotrf
+from scipy.linalg.lapack import dsyevr as _dsyevr
 
 from coordinator.mpc.codegen import compile_functions
 from coordinator.mpc.sqp_functions import build_functions
@@ -80,11 +82,15 @@ class CondensedSQP:
         if compile:  # CodegenError propagates: the caller decides the fallback
             lib = compile_functions("cmda_sqp", list(fns.values()), cache=cache)
             self._fn = {k: lib[f"cmda_sqp_{k}"] for k in fns}
-            self._views = {k: lib[f"cmda_sqp_{k}"].views for k in ("qp", "merit")}  # consumed at once
+            qpo, post, trial = lib["cmda_sqp_qp"]._out, lib["cmda_sqp_post"], lib["cmda_sqp_trial"]
+            for i, j in enumerate((3, 6, 5, 2, 7)):  # post reads Zt, z0, g, M, A from the qp's own buffers
+                post.bind(i, qpo[j])
+            trial.bind(2, post._out[0])               # and the line search dz from post's
+            self._views = {k: lib[f"cmda_sqp_{k}"].views for k in ("qp", "post", "merit", "trial")}  # consumed at once
             self.cache_path, self.rebuilt = str(lib.path), lib.rebuilt
         else:
             self._fn = {k: casadi_call(f) for k, f in fns.items()}
-            self._views = {k: self._fn[k] for k in ("qp", "merit")}
+            self._views = {k: self._fn[k] for k in ("qp", "post", "merit", "trial")}
         n = N * m
         self.Q, self.R, self.Qf_beta = (np.asarray(v, float) for v in (Q, R, Qf_beta))
 
@@ -141,7 +147,8 @@ class CondensedSQP:
         if _dpotrf(Hs, lower=1, overwrite_a=1, clean=0)[1] != 0:  # not positive definite: inertia correction
             self.convexified += 1
             self.corrected = True
-            w0 = float(np.linalg.eigvalsh(H)[0])
+            w, _, found, _, info = _dsyevr(H, compute_v=0, range="I", il=1, iu=1)  # the smallest eigenvalue only
+            w0 = float(w[0]) if info == 0 and found == 1 else float(np.linalg.eigvalsh(H)[0])
             H = H.copy()
             H.flat[::H.shape[0] + 1] += 2 * eps - w0
         return H
@@ -190,7 +197,7 @@ class CondensedSQP:
         return the current inputs with their rollout as the nodes. Returns ``(U, X, status, it, ok)``."""
         N, d, m = self.N, self.d, self.m
         n, z = N * m, d + m
-        qpf, merit = self._views["qp"], self._views["merit"]
+        qpf, post, trial = self._views["qp"], self._views["post"], self._views["trial"]
         Uw = np.clip(U0, lo, hi)
         X = self.rollout(x, Uw) if X0 is None else np.array(X0, dtype=float)
         X[0] = x
@@ -205,10 +212,10 @@ class CondensedSQP:
                 lam = self._fn["adjoint"](out[7], out[5].reshape(N + 1, z)[1:, :d])[0].reshape(N, d)
             J, theta, M, Zt, r, g, z0, A = qpf(X, Uw, lam, XTc, URc)
             J, theta = float(J[0]), float(theta[0])
-            if not (np.isfinite(J) and np.isfinite(theta)):
+            if not (math.isfinite(J) and math.isfinite(theta)):
                 return None, None, f"{name} not finite at iteration {k}", k, False
-            M, Zf = M.reshape(N + 1, z, z), Zt.reshape(z * (N + 1), n)
-            H = Zf.T @ (M @ Zf.reshape(N + 1, z, n)).reshape(-1, n)
+            Zf = Zt.reshape(z * (N + 1), n)  # the condensed QP: H = Z' M Z, h = Z' r
+            H = Zf.T @ (M.reshape(N + 1, z, z) @ Zf.reshape(N + 1, z, n)).reshape(-1, n)
             H = 0.5 * (H + H.T)
             h = Zf.T @ r
             if self.hessian == "exact":
@@ -228,13 +235,13 @@ class CondensedSQP:
                 theta_max = None
                 continue
             warm = self.sense
-            dz = (Zf @ dU.reshape(-1) + z0).reshape(N + 1, z)           # [dX_k; dU_k], k = 0..N
-            dX = dz[1:, :d]
-            step = float(np.max(np.abs(dz)))
-            # the QP's multipliers of the dynamics: lam_k = g_x_k + (M dz)_x_k + A_k' lam_{k+1}
-            wx = g.reshape(N + 1, z)[1:, :d] + (M[1:, :d, :] @ dz[1:, :, None])[:, :, 0]
-            lam_qp = self._fn["adjoint"](A, wx)[0].reshape(N, d)
-            small = float(np.max(np.abs(dU), initial=0.0)) <= self.tol
+            dUf = dU.reshape(-1)
+            # one call: dz = [dX_k; dU_k] (k = 0..N), the QP's multipliers of the dynamics
+            # lam_k = g_x_k + (M dz)_x_k + A_k' lam_{k+1}, g' dz, max |dz|, max |dU|
+            dz, lq, DJ, step, dumax = post(Zt, z0, g, M, A, dUf)
+            lam_qp = lq.reshape(N, d).copy()
+            DJ, step = float(DJ[0]), float(step[0])
+            small = float(dumax[0]) <= self.tol
             if small and self.hessian == "exact" and self.corrected:
                 # a step small only because the inertia correction made the Hessian huge is no
                 # convergence (a strict local solution needs no correction on its free variables):
@@ -252,7 +259,6 @@ class CondensedSQP:
                 filt.clear()
                 theta_max = None
                 continue
-            DJ = float(g @ dz.reshape(-1))                                # directional derivative of J
             if theta <= 1e-12 and -DJ <= STATIONARY * max(1.0, abs(J)) and not (self.hessian == "exact"
                                                                                 and self.corrected):
                 self.lam = lam_qp
@@ -260,10 +266,12 @@ class CondensedSQP:
             if theta_max is None:
                 theta_max = 1e4 * max(1.0, theta)
             alpha, accepted, ftype = 1.0, False, False
+            Xa = Ua = None
             for _ in range(self.ls_max):
-                Xt, Ut = _with(X, alpha * dX), Uw + alpha * dU
-                Jt, tht = (float(v[0]) for v in merit(Xt, Ut, XTc, URc))
-                if np.isfinite(Jt) and np.isfinite(tht) and tht <= theta_max and not any(
+                # the trial point (X, U) + alpha (dX, dU) and its (J, theta), one call
+                Jv, thv, Xa, Ua = trial(X, Uw, dz, dUf, alpha, XTc, URc)
+                Jt, tht = float(Jv[0]), float(thv[0])
+                if math.isfinite(Jt) and math.isfinite(tht) and tht <= theta_max and not any(
                         tht >= tf and Jt >= jf for tf, jf in filt):
                     # switching condition (Waechter and Biegler, as in IPOPT): an f-type step needs Armijo on J
                     ftype = DJ < 0 and alpha * (-DJ) ** 2.3 > theta ** 1.1
@@ -272,9 +280,11 @@ class CondensedSQP:
                     if accepted:
                         break
                 alpha *= 0.5
+            if accepted:
+                Xt, Ut = Xa.reshape(N + 1, d).copy(), Ua.reshape(N, m).copy()
             if (not accepted or alpha < ALPHA_RESTORE) and theta > 0:
                 # restoration by simulation: close the defects (the rollout of the inputs), restart the filter
-                Ut = Uw + alpha * dU if accepted else Uw
+                Ut = Ut if accepted else Uw
                 Xt = self.rollout(x, np.clip(Ut, lo, hi))
                 filt.clear()
                 theta_max = None
@@ -292,9 +302,3 @@ class CondensedSQP:
                 return Uw, self.rollout(x, Uw), f"{name} time budget ({k} it, step {step:.1e})", k, True
         return None, None, f"{name} max_iter ({max_iter}, last step {step:.2e})", max_iter, False
 
-
-def _with(X: np.ndarray, dX: np.ndarray) -> np.ndarray:
-    """``X`` with ``dX`` added to the nodes ``X_1..X_N`` (a new array)."""
-    Xt = X.copy()
-    Xt[1:] += dX
-    return Xt

@@ -97,10 +97,29 @@ def build_functions(F: ca.Function, d: int, m: int, N: int, Q: np.ndarray, R: np
     else:
         lam = w
     adjoint = ca.Function(f"{prefix}_adjoint", [Aa, w], [ca.densify(lam)])
+    # after the QP, one call: the step dz = Z dU + z0, the QP's multipliers of the dynamics
+    # lam_k = g_x_k + (M dz)_x_k + A_k' lam_{k+1}, the directional derivative g' dz, max |dz|, max |dU|
+    Zt_in, z0_in, g_in = ca.MX.sym("Zt", n, z * (N + 1)), ca.MX.sym("z0", z * (N + 1)), ca.MX.sym("g", z * (N + 1))
+    M_in, dU_in = ca.MX.sym("M", z, z * (N + 1)), ca.MX.sym("dU", n)
+    dz = ca.mtimes(Zt_in.T, dU_in) + z0_in
+    dzm = ca.reshape(dz, z, N + 1)
+    gm = ca.reshape(g_in, z, N + 1)
+    wx = ca.horzcat(*[gm[:d, k] + ca.mtimes(M_in[:d, k * z:(k + 1) * z], dzm[:, k]) for k in range(1, N + 1)])
+    post = ca.Function(f"{prefix}_post", [Zt_in, z0_in, g_in, M_in, Aa, dU_in],
+                       [ca.densify(v) for v in (dz, adjoint(Aa, wx), ca.dot(g_in, dz), ca.mmax(ca.fabs(dz)),
+                                                ca.mmax(ca.fabs(dU_in)))])
     fmap = ca.Function(f"{prefix}_f", [xs, us], [fx]).map(N)
     merit = ca.Function(f"{prefix}_merit", [X, U, XT, UR],
                         [ca.densify(J), ca.densify(ca.sum1(ca.sum2(ca.fabs(fmap(X[:, :N], U) - X[:, 1:]))))])
+    # a line-search trial in one call: (X, U) + alpha (dX, dU) and its merit (J, theta)
+    dz_in, al = ca.MX.sym("dz", z * (N + 1)), ca.MX.sym("alpha")
+    dzr = ca.reshape(dz_in, z, N + 1)
+    Xa = ca.horzcat(X[:, 0], X[:, 1:] + al * dzr[:d, 1:])
+    Ua = U + al * ca.reshape(dU_in, m, N)
+    Jm, thm = merit(Xa, Ua, XT, UR)
+    trial = ca.Function(f"{prefix}_trial", [X, U, dz_in, dU_in, al, XT, UR],
+                        [ca.densify(v) for v in (Jm, thm, Xa, Ua)])
     xt = ca.MX.sym("xt", d)
     roll = ca.Function(f"{prefix}_step", [xs, us], [fx]).mapaccum(f"{prefix}_roll", N)
     rollout = ca.Function(f"{prefix}_rollout", [xt, U], [ca.densify(ca.horzcat(xt, roll(xt, U)))])
-    return {"qp": qp, "adjoint": adjoint, "merit": merit, "rollout": rollout}
+    return {"qp": qp, "adjoint": adjoint, "post": post, "merit": merit, "trial": trial, "rollout": rollout}

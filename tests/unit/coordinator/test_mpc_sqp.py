@@ -47,7 +47,7 @@ def test_condensed_qp_is_the_second_order_model_of_the_shooting_cost(model, comp
     x = np.array([0.5, 0.5])
     U = rng.uniform(0.3, 1.5, (N, MU))
     X = sq.rollout(x, U)
-    _, _, _, _, _, _, _, A = sq._fn["qp"](X, U, np.zeros((N, D)), XT, UR)
+    A = sq._fn["qp"](X, U, np.zeros((N, D)), XT, UR)[7]
     gx = np.vstack([(X[1:N] - XT[:N - 1]) @ Q.T, (QF @ (X[N] - XT[-1]))[None]])
     lam = sq._fn["adjoint"](A, gx)[0].reshape(N, D)  # first-order multipliers
     J, theta, H, h, z0, _ = data(sq, X, U, lam)
@@ -60,7 +60,7 @@ def test_condensed_qp_is_the_second_order_model_of_the_shooting_cost(model, comp
 
     def grad(Uv):
         Xv = sq.rollout(x, Uv)
-        _, _, _, _, _, _, _, Av = sq._fn["qp"](Xv, Uv, np.zeros((N, D)), XT, UR)
+        Av = sq._fn["qp"](Xv, Uv, np.zeros((N, D)), XT, UR)[7]
         gxv = np.vstack([(Xv[1:N] - XT[:N - 1]) @ Q.T, (QF @ (Xv[N] - XT[-1]))[None]])
         lv = sq._fn["adjoint"](Av, gxv)[0].reshape(N, D)
         return data(sq, Xv, Uv, lv)[3]
