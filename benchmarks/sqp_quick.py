@@ -114,7 +114,8 @@ def main() -> None:
             print(f"{sc:17s} {r['mode']:8s} sqp median {s['ms']['median']:.3f} ms p99 {s['ms']['p99']:.2f} ms "
                   f"it {s['iterations']['median']:.0f}/{s['iterations']['p99']:.0f}/{s['iterations']['max']:.0f} "
                   f"cost {s['cost']:.6g} fail {s['failures']} retried {s['retried']} | do-mpc median "
-                  f"{dm.get('ms', {}).get('median', float('nan')):.2f} p99 {dm.get('ms', {}).get('p99', float('nan')):.1f}"
+                  f"{dm.get('ms', {}).get('median', float('nan')):.2f} p99 "
+                  f"{dm.get('ms', {}).get('p99', float('nan')):.1f}"
                   f" cost {dm.get('cost', float('nan')):.6g} | x {s.get('x_dompc_median', float('nan')):.1f} / "
                   f"{s.get('x_dompc_p99', float('nan')):.1f} rel {s.get('rel_cost_vs_dompc', float('nan')):+.2e} "
                   f"load {r['load']}", flush=True)

@@ -36,7 +36,8 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-CFLAGS = ("-O3", "-fPIC", "-shared")  # -O3: 25-30 % faster model functions than -O2 (IEEE semantics kept: no -ffast-math)
+# -O3: the SQP's main function 25-30 % faster than at -O2; IEEE arithmetic kept (no -ffast-math)
+CFLAGS = ("-O3", "-fPIC", "-shared")
 
 
 class CodegenError(RuntimeError):

@@ -54,8 +54,15 @@ DEFECT_TOL = 1e-9       # no defect: sum_i |c_i|_1 at most this relative to the 
 def casadi_call(f: ca.Function):
     """Call a CasADi Function like a :class:`codegen.CFunction` (numpy in, flat column-major numpy out)."""
 
-    def call(*args: np.ndarray) -> tuple[np.ndarray, ...]:
-        ins = [np.reshape(np.ravel(a), (f.size2_in(i), f.size1_in(i))).T for i, a in enumerate(args)]
+    last: dict[int, np.ndarray] = {}
+
+    def call(*args: np.ndarray | None) -> tuple[np.ndarray, ...]:
+        """``None``: the input of the last call (as :meth:`codegen.CFunction.views`)."""
+        ins = []
+        for i, a in enumerate(args):
+            if a is not None:
+                last[i] = np.reshape(np.ravel(a), (f.size2_in(i), f.size1_in(i))).T
+            ins.append(last[i])
         out = f(*ins)
         out = out if isinstance(out, tuple) else (out,)
         return tuple(np.asarray(o).reshape(-1, order="F") for o in out)
@@ -175,9 +182,11 @@ class CondensedSQP:
             okq, st = bool(stt.get("success", False)), f"qrqp {stt.get('return_status', '?')}"
             it = int(stt.get("iter_count", 0))
             dU = np.asarray(r["x"]).reshape(-1)
-        if not okq or not np.all(np.isfinite(dU)):
+        if not okq:
             raise RuntimeError(f"QP failed ({st})")
-        viol = float(np.maximum(lb - dU, dU - ub).max())
+        viol = float(np.maximum(lb - dU, dU - ub).max())  # NaN or inf when dU is not finite
+        if not math.isfinite(viol):
+            raise RuntimeError(f"QP failed ({st}, not finite)")
         if viol > self.bound_tol:  # a QP "success" outside its own bounds (qrqp does this) is a failure
             raise RuntimeError(f"QP solution outside U by {viol:.3g} ({st})")
         return dU.reshape(N, m), st, it
@@ -206,11 +215,18 @@ class CondensedSQP:
         qp_st, step, k, restored_at = "", float("inf"), 0, -1
         filt: list[tuple[float, float]] = []  # the filter of (defects, objective) pairs (IPOPT's line search)
         theta_max: float | None = None
+        lo_b, hi_b = lo + 1e-12, hi - 1e-12  # an input at its bound (for the decoupling below)
+        # the targets are constant within a solve: copied into the qp and trial functions' buffers by
+        # their first call (None afterwards: that input is not copied again)
+        tq: tuple = (XTc, URc)
+        first_trial = True
         for k in range(1, max_iter + 1):
             if lam is None:  # the first-order multipliers: exact where the nodes are consistent
-                out = qpf(X, Uw, np.zeros(N * d), XTc, URc)
+                out = qpf(X, Uw, np.zeros(N * d), *tq)
+                tq = (None, None)
                 lam = self._fn["adjoint"](out[7], out[5].reshape(N + 1, z)[1:, :d])[0].reshape(N, d)
-            J, theta, M, Zt, r, g, z0, A = qpf(X, Uw, lam, XTc, URc)
+            J, theta, M, Zt, r, g, z0, A = qpf(X, Uw, lam, *tq)
+            tq = (None, None)
             J, theta = float(J[0]), float(theta[0])
             if not (math.isfinite(J) and math.isfinite(theta)):
                 return None, None, f"{name} not finite at iteration {k}", k, False
@@ -220,7 +236,7 @@ class CondensedSQP:
             h = Zf.T @ r
             if self.hessian == "exact":
                 hm = h.reshape(N, m)
-                binding = ((Uw <= lo[None, :] + 1e-12) & (hm > 0)) | ((Uw >= hi[None, :] - 1e-12) & (hm < 0))
+                binding = ((Uw <= lo_b) & (hm > 0)) | ((Uw >= hi_b) & (hm < 0))
                 H = self._positive(H, binding.reshape(-1))
             try:
                 dU, qp_st, _ = self.qp_step(H, h, Uw, lo, hi, warm)
@@ -269,7 +285,8 @@ class CondensedSQP:
             Xa = Ua = None
             for _ in range(self.ls_max):
                 # the trial point (X, U) + alpha (dX, dU) and its (J, theta), one call
-                Jv, thv, Xa, Ua = trial(X, Uw, dz, dUf, alpha, XTc, URc)
+                Jv, thv, Xa, Ua = trial(X, Uw, dz, dUf, alpha, *((XTc, URc) if first_trial else (None, None)))
+                first_trial = False
                 Jt, tht = float(Jv[0]), float(thv[0])
                 if math.isfinite(Jt) and math.isfinite(tht) and tht <= theta_max and not any(
                         tht >= tf and Jt >= jf for tf, jf in filt):
