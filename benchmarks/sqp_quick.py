@@ -4,7 +4,9 @@
     .venv/bin/python benchmarks/sqp_quick.py --profile [--scenario cstr]      # cProfile of the sqp loop alone
 
 The two loops run interleaved in one process (lockstep, order alternated every step), as in
-``_cstr.run``; prints median / p99 per step, the ratios do-mpc / sqp, closed-loop costs, failures
+``_cstr.run``; prints median / p99 per step, the ratios do-mpc / sqp in wall time (the issue's
+measure) and in the solve's CPU time (``time.thread_time``: not inflated when other jobs preempt
+the process, which sets a fast solver's p99 on a loaded machine), closed-loop costs, failures
 and retries. Writes ``runs/benchmarks/sqp_quick.json`` (git-ignored). The cost rule against the best
 exact solve is the full benchmark's (``performance.py --only cstr``): this compares against do-mpc,
 which lands on exact IPOPT (warm)'s loop.
@@ -19,6 +21,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -44,13 +47,27 @@ def loop(scen: str, adapt: bool, steps: int, with_dompc: bool) -> dict:
         solvers["do-mpc"] = DoMpcTracking(a.model, ref, a.U, N=s.horizon, Q=des.Q_mpc, R=des.R_mpc, Qf=des.Qf,
                                           beta=s.beta, terminal=s.terminal)
     names = list(solvers)
+    cpu: dict[str, list[float]] = {k: [] for k in names}
+
+    def on_cpu(k: str):  # the solve's CPU time (this thread): what preemption by other jobs does not inflate
+        f = solvers[k].solve
+
+        def call(*args):
+            c0 = time.thread_time()
+            try:
+                return f(*args)
+            finally:
+                cpu[k].append((time.thread_time() - c0) * 1e3)
+        return call
+
+    solve = {k: on_cpu(k) for k in names}
     st = {k: cstr.loop_state(a, adapt) for k in names}
     rec = {k: {"x": [a.x0.copy()], "um": [], "ms": [], "ok": [], "it": [], "retried": 0} for k in names}
     load0 = os.getloadavg()[0]
     for t in range(steps):
         order = names if t % 2 == 0 else names[::-1]
         for k in order:
-            o = cstr.step(st[k], t, solvers[k].solve, a, exp.Gamma, exp.epsilon, lost=lost)
+            o = cstr.step(st[k], t, solve[k], a, exp.Gamma, exp.epsilon, lost=lost)
             r = rec[k]
             r["x"].append(st[k]["x"])
             r["um"].append(o["u_m"])
@@ -67,6 +84,7 @@ def loop(scen: str, adapt: bool, steps: int, with_dompc: bool) -> dict:
         dx, du = x[:steps] - xr[:steps], um - ur
         cost = float(np.einsum("ti,ij,tj->", dx, des.Q_mpc, dx) + np.einsum("ti,ij,tj->", du, des.R_mpc, du))
         out["solvers"][k] = {"cost": cost, "ms": cstr.stats(np.array(r["ms"])[1:]),
+                             "cpu_ms": cstr.stats(np.array(cpu[k])[1:]),
                              "iterations": cstr.stats(np.array(r["it"])[1:]),
                              "failures": int((~np.array(r["ok"])).sum()), "retried": r["retried"]}
     if with_dompc:
@@ -74,6 +92,8 @@ def loop(scen: str, adapt: bool, steps: int, with_dompc: bool) -> dict:
         s["x_dompc_median"] = dm["ms"]["median"] / s["ms"]["median"]
         s["x_dompc_p99"] = dm["ms"]["p99"] / s["ms"]["p99"]
         s["rel_cost_vs_dompc"] = (s["cost"] - dm["cost"]) / dm["cost"]
+        s["x_dompc_cpu_median"] = dm["cpu_ms"]["median"] / s["cpu_ms"]["median"]
+        s["x_dompc_cpu_p99"] = dm["cpu_ms"]["p99"] / s["cpu_ms"]["p99"]
     return out
 
 
@@ -110,15 +130,16 @@ def main() -> None:
             r = loop(sc, ad, args.steps, with_dompc)
             res.append(r)
             s = r["solvers"]["sqp"]
-            dm = r["solvers"].get("do-mpc", {})
+            dm = r["solvers"].get("do-mpc", {"ms": {}, "cpu_ms": {}})
+            nan = float("nan")
+            it = s["iterations"]
             print(f"{sc:17s} {r['mode']:8s} sqp median {s['ms']['median']:.3f} ms p99 {s['ms']['p99']:.2f} ms "
-                  f"it {s['iterations']['median']:.0f}/{s['iterations']['p99']:.0f}/{s['iterations']['max']:.0f} "
-                  f"cost {s['cost']:.6g} fail {s['failures']} retried {s['retried']} | do-mpc median "
-                  f"{dm.get('ms', {}).get('median', float('nan')):.2f} p99 "
-                  f"{dm.get('ms', {}).get('p99', float('nan')):.1f}"
-                  f" cost {dm.get('cost', float('nan')):.6g} | x {s.get('x_dompc_median', float('nan')):.1f} / "
-                  f"{s.get('x_dompc_p99', float('nan')):.1f} rel {s.get('rel_cost_vs_dompc', float('nan')):+.2e} "
-                  f"load {r['load']}", flush=True)
+                  f"it {it['median']:.0f}/{it['p99']:.0f}/{it['max']:.0f} cost {s['cost']:.6g} fail {s['failures']} "
+                  f"retried {s['retried']} | do-mpc median {dm['ms'].get('median', nan):.2f} p99 "
+                  f"{dm['ms'].get('p99', nan):.1f} cost {dm.get('cost', nan):.6g} | x do-mpc "
+                  f"{s.get('x_dompc_median', nan):.1f} / {s.get('x_dompc_p99', nan):.1f}, CPU time "
+                  f"{s.get('x_dompc_cpu_median', nan):.1f} / {s.get('x_dompc_cpu_p99', nan):.1f} | rel "
+                  f"{s.get('rel_cost_vs_dompc', nan):+.2e} | load {r['load']}", flush=True)
     print(write_result(args.out, "sqp_quick", {"runs": res}))
 
 

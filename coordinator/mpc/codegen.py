@@ -36,7 +36,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-# -O3: the SQP's main function 25-30 % faster than at -O2; IEEE arithmetic kept (no -ffast-math)
+# -O3: the SQP's main function faster than at -O2 (a one-off comparison); IEEE arithmetic kept (no -ffast-math)
 CFLAGS = ("-O3", "-fPIC", "-shared")
 
 
