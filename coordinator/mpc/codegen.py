@@ -36,8 +36,11 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-# -O3: the SQP's main function faster than at -O2 (a one-off comparison); IEEE arithmetic kept (no -ffast-math)
-CFLAGS = ("-O3", "-fPIC", "-shared")
+CFLAGS = ("-O2", "-fPIC", "-shared")
+# the SQP's per-iteration functions: faster at -O3 than at -O2 (a one-off comparison) for a longer
+# compile; IEEE arithmetic either way (no -ffast-math). The other builds (IPOPT's
+# derivatives, cmda check's model bounds: compile time matters there, issue #21) stay at -O2.
+FAST = ("-O3", "-fPIC", "-shared")
 
 
 class CodegenError(RuntimeError):
@@ -85,8 +88,8 @@ def generate_source(name: str, functions: list[ca.Function]) -> str:
     return cg.dump()
 
 
-def source_hash(src: str, cc: str) -> str:
-    key = "\n".join([src, cc, " ".join(CFLAGS), _compiler_id(cc)])
+def source_hash(src: str, cc: str, flags: tuple[str, ...] = CFLAGS) -> str:
+    key = "\n".join([src, cc, " ".join(flags), _compiler_id(cc)])
     return hashlib.sha256(key.encode()).hexdigest()[:20]
 
 
@@ -154,10 +157,11 @@ class CompiledLibrary:
         return self.functions[name]
 
 
-def compile_source(name: str, src: str, *, cache: str | os.PathLike[str] | None = None) -> tuple[Path, bool]:
+def compile_source(name: str, src: str, *, cache: str | os.PathLike[str] | None = None,
+                   flags: tuple[str, ...] = CFLAGS) -> tuple[Path, bool]:
     """Compile C source to ``<cache>/<name>-<hash>.so`` unless that file exists; returns (path, rebuilt)."""
     cc = compiler()
-    h = source_hash(src, cc)
+    h = source_hash(src, cc, flags)
     d = cache_dir(cache)
     so = d / f"{name}-{h}.so"
     if so.exists():
@@ -166,7 +170,7 @@ def compile_source(name: str, src: str, *, cache: str | os.PathLike[str] | None 
         c_file = Path(tmp) / f"{name}.c"
         c_file.write_text(src)
         tmp_so = Path(tmp) / f"{name}.so"
-        cmd = [cc, *CFLAGS, "-o", str(tmp_so), str(c_file), "-lm"]
+        cmd = [cc, *flags, "-o", str(tmp_so), str(c_file), "-lm"]
         try:
             r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, check=False)
         except (OSError, subprocess.SubprocessError) as exc:
@@ -177,10 +181,10 @@ def compile_source(name: str, src: str, *, cache: str | os.PathLike[str] | None 
     return so, True
 
 
-def compile_functions(name: str, functions: list[ca.Function], *,
-                      cache: str | os.PathLike[str] | None = None) -> CompiledLibrary:
+def compile_functions(name: str, functions: list[ca.Function], *, cache: str | os.PathLike[str] | None = None,
+                      flags: tuple[str, ...] = CFLAGS) -> CompiledLibrary:
     """Generate C for ``functions``, compile (or reuse the cached build) and load it."""
-    so, rebuilt = compile_source(name, generate_source(name, functions), cache=cache)
+    so, rebuilt = compile_source(name, generate_source(name, functions), cache=cache, flags=flags)
     lib = ctypes.CDLL(str(so))
     return CompiledLibrary(so, rebuilt, {f.name(): CFunction(lib, f) for f in functions})
 

@@ -41,7 +41,7 @@ import numpy as np
 from scipy.linalg.lapack import dpotrf as _dpotrf
 from scipy.linalg.lapack import dsyevr as _dsyevr
 
-from coordinator.mpc.codegen import compile_functions
+from coordinator.mpc.codegen import FAST, compile_functions
 from coordinator.mpc.sqp_functions import build_functions
 
 QP_SOLVERS = ("daqp", "qrqp")
@@ -87,7 +87,7 @@ class CondensedSQP:
         self.rebuilt = False
         fns = build_functions(F, d, m, N, Q, R, Qf_beta, exact=hessian == "exact")
         if compile:  # CodegenError propagates: the caller decides the fallback
-            lib = compile_functions("cmda_sqp", list(fns.values()), cache=cache)
+            lib = compile_functions("cmda_sqp", list(fns.values()), cache=cache, flags=FAST)
             self._fn = {k: lib[f"cmda_sqp_{k}"] for k in fns}
             qpo, post, trial = lib["cmda_sqp_qp"]._out, lib["cmda_sqp_post"], lib["cmda_sqp_trial"]
             for i, j in enumerate((3, 6, 5, 2, 7)):  # post reads Zt, z0, g, M, A from the qp's own buffers

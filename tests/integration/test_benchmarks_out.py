@@ -15,8 +15,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-SCRIPTS = ["codec.py", "dashboard_overhead.py", "limits.py", "memory.py", "sqp_quick.py", "throughput.py",
-           "tls_overhead.py"]
+SCRIPTS = ["check_time.py", "codec.py", "dashboard_overhead.py", "limits.py", "memory.py", "sqp_quick.py",
+           "throughput.py", "tls_overhead.py"]
 
 
 def test_every_benchmark_takes_out_and_defaults_to_runs():

@@ -138,7 +138,8 @@ def test_compiled_bounds_equal_those_on_casadis_vm(tmp_path):
     m = M.cstr_model(0.5, 4)
     X, U = Box(np.zeros(2), np.array([1.0, 1.2])), Box(np.zeros(1), 2 * np.ones(1))  # cooler than X: fewer substeps
     vm = BD.model_bounds(m, X, U, 0.25, per_axis=5)
-    c = BD.model_bounds(m, X, U, 0.25, per_axis=5, compile=lambda name, fns: compile_externals(name, fns, cache=tmp_path))
+    c = BD.model_bounds(m, X, U, 0.25, per_axis=5,
+                        compile=lambda name, fns: compile_externals(name, fns, cache=tmp_path))
     assert 4 < vm["reference"]["n_ref"] <= 128, vm["reference"]
     assert any(tmp_path.glob("cmda_bounds*.so"))  # the compiled path ran
     assert vm["reference"] == c["reference"]
