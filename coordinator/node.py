@@ -16,7 +16,11 @@ solved from the agent's join state (the same reference the first coordinator had
 by the agent's step, the MPC warm-started from the plan the agent holds. The process driver
 (:meth:`CoordinatorNode.run`) handles everything waiting in its inbox at once and serves only
 each agent's newest observation (older ones are ``superseded``), so a coordinator that was frozen
-resumes from the agents' present, not from its backlog.
+resumes from the agents' present, not from its backlog. Those are served as one *tick*
+(:mod:`coordinator.serving`): scheduled longest-unserved first, deferred or dropped as late under overload
+(:mod:`coordinator.ticks`), solved together where they share a linear design (:mod:`coordinator.batching`),
+reported in one telemetry message. The joins of a turn take at most ``join_budget_s``; the others wait for
+the next turn, and idle time prepares the next agents' governors ahead of their joins.
 
 Every input is checked before use (:mod:`cmda.wire.validate`): a payload is bounded in size before
 it is decoded, an observation must have the scenario's shapes and finite numbers, and its step
@@ -36,8 +40,7 @@ one with no identity of the run, is reported as a warning.
 Drivers, as for the agent: :meth:`CoordinatorNode.run` blocks on the inbox (a process over
 Zenoh), :meth:`CoordinatorNode.poll` handles what the inbox holds and returns (the in-process
 scheduler). Transport callbacks only enqueue. The clock only decides the emulated links'
-time base (:meth:`cmda.node.clock.Clock.link_sender`): the coordinator answers each
-observation as it comes.
+time base (:meth:`cmda.node.clock.Clock.link_sender`) and, in real time, the observations' deadlines.
 """
 
 from __future__ import annotations
@@ -58,27 +61,21 @@ from cmda.scenario.experiment import Experiment
 from cmda.transport import security
 from cmda.transport.base import Transport
 from cmda.wire import codec, keys, validate
-from cmda.wire.messages import (
-    AgentStatus,
-    Command,
-    CoordinatorTelemetry,
-    Envelope,
-    Event,
-    FinalAck,
-    Observation,
-)
-from coordinator.controller import Joined, controllers
+from cmda.wire.messages import AgentStatus, Envelope, Event, FinalAck, Observation
+from coordinator.batching import BATCH_MIN
+from coordinator.controller import controllers
 from coordinator.design import AgentDesign, design_all
 from coordinator.fallback import FallbackDesign
 from coordinator.membership import Membership
 from coordinator.record import coordinator_arrays
 from coordinator.served import Served, Timeouts
+from coordinator.serving import INTERNAL, Request, Serving
 
 ROLE = keys.COORDINATOR
 ALIVE = "__alive__/"  # inbox marker: an agent's liveliness token appeared (b"1") or disappeared (b"0")
 LINK = "__link__/"    # inbox marker: a remote session connected (b"1<zid> <identity>") or left (b"0...")
 SLACK_S = 1.0         # realtime: seconds of network delay and jitter allowed in an observation's step window
-INTERNAL = "internal-error"  # a message whose handling raised: dropped, counted, reported
+HOUSEKEEPING_S = 0.05  # the process driver applies the membership timeouts (and streams the record) this often
 REPORT_WAIT_S = 2.0   # an agent met mid-run is joined from its report (AgentStatus, sent at least every second
 #                       while it is lost); only after this long without one from its current state
 
@@ -88,12 +85,12 @@ def new_incarnation() -> str:
     return secrets.token_hex(8)
 
 
-class CoordinatorNode(Membership, NodeBase):
+class CoordinatorNode(Membership, Serving, NodeBase):
     def __init__(self, exp: Experiment, transport: Transport, run_id: str, *, clock: Clock | None = None,
                  adapt: bool = True, designs: dict[str, AgentDesign] | None = None,
                  downlinks: dict[str, Any] | None = None, incarnation: str | None = None,
                  sessions: Mapping[str, str] | None = None, monotonic: Any = time.monotonic,
-                 record_dir: Path | None = None):
+                 record_dir: Path | None = None, batch_min: int = BATCH_MIN):
         super().__init__(run_id, ROLE, monotonic=monotonic)
         self.exp, self.tr, self.adapt = exp, transport, adapt
         self.incarnation = incarnation if incarnation is not None else new_incarnation()
@@ -101,9 +98,11 @@ class CoordinatorNode(Membership, NodeBase):
         self.clock: Clock = clock if clock is not None else LockstepClock(exp.dt, exp.runtime.deadline)
         self.designs = designs or design_all(exp)
         self.served = {aid: Served(c) for aid, c in controllers(self.designs, adapt=adapt).items()}
+        self._init_serving(batch_min)
         self.shapes = {aid: validate.Shapes(d.agent.model.d, d.agent.model.m, d.agent.mpc.horizon)
                        for aid, d in self.designs.items()}
         self.downlinks: dict[str, LinkSender] = {}
+        self._from_agents = 0  # messages enqueued from agents (observations, statuses, liveliness)
         for aid, link in (downlinks or {}).items():
             k = keys.cmd(run_id, aid)
             self.downlinks[aid] = self.clock.link_sender(link, lambda data, k=k: self.tr.publish(k, data), self.header)
@@ -125,19 +124,24 @@ class CoordinatorNode(Membership, NodeBase):
         transport.declare_token(keys.coordinator_token(run_id, self.incarnation))
 
     def agent_waiting(self) -> bool:
-        """Does the inbox hold anything from an agent (not only session link events)?"""
-        with self.inbox.mutex:
-            return any(not k.startswith(LINK) for k, _ in self.inbox.queue)
+        """Has anything come from an agent (not only session link events)? Asked before serving starts."""
+        return self._from_agents > 0
+
+    def enqueue(self, key: str, payload: bytes) -> None:  # the transport's thread
+        self._from_agents += 1
+        self.inbox.put((key, payload))
 
     def _on_session(self, zid: str, identity: str | None, up: bool) -> None:  # the transport's thread
         self.inbox.put((LINK + zid, (b"1" if up else b"0") + (identity or "").encode()))
 
     def _on_agent_alive(self, key: str, alive: bool) -> None:
+        self._from_agents += 1
         self.inbox.put((ALIVE + keys.last_chunk(key), b"1" if alive else b"0"))
 
     def event(self, level: str, text: str) -> None:
         self.log(level, text)
-        self.tr.publish(self._k_event, codec.encode(Event(self.header(0), level, text)))
+        if self.tr.has_subscribers(self._k_event):
+            self.tr.publish(self._k_event, codec.encode(Event(self.header(0), level, text)))
 
     # ----------------------------------------------------------------- protocol
 
@@ -231,7 +235,7 @@ class CoordinatorNode(Membership, NodeBase):
         else:  # predict: the nominal model with the MPC component the agent applied if our last command
             # arrived; u^a is taken to cancel the disturbance, as in the MPC's own prediction
             x_pred = a.model.step(s.x_hat, a.U.clip(s.u_m + s.u_a) - s.u_a)
-        self._serve(aid, s, joined, step, x_pred, s.u_a, predicted=True, arrival=None, t_in=time.perf_counter())
+        self._request(Request(aid, s, joined, step, x_pred, s.u_a, True, None, time.perf_counter(), None))
 
     def _on_observation(self, aid: str, s: Served, obs: Observation, arrival: float | None = None) -> None:
         t_in = time.perf_counter()
@@ -265,7 +269,12 @@ class CoordinatorNode(Membership, NodeBase):
                 s.report_wait = now if s.report_wait is None else s.report_wait
                 if now - s.report_wait < REPORT_WAIT_S:
                     return
+            if self._collect is not None and self._join_spent > self.join_budget_s:
+                self._backlog[aid] = (obs, arrival)  # this turn's joins have had their time: the next turn's
+                return
+            t_join = time.perf_counter()
             joined = self._join(aid, s, step, obs.x)
+            self._join_spent += time.perf_counter() - t_join
             if joined is None:
                 return
             codegen_error = getattr(joined.mpc, "codegen_error", None)
@@ -277,41 +286,8 @@ class CoordinatorNode(Membership, NodeBase):
         if src is not None:
             s.acked[src] += 1
         u_a = obs.u_a if self.adapt else np.zeros_like(obs.u_a)
-        self._serve(aid, s, joined, step, obs.x, u_a, predicted=False, arrival=arrival, t_in=t_in)
-
-    def _serve(self, aid: str, s: Served, joined: Joined, step: int, x: np.ndarray, u_a: np.ndarray, *,
-               predicted: bool, arrival: float | None, t_in: float) -> None:
-        s.last_step = step
-        s.served_at = self._monotonic()
-        s.x_hat, s.u_a = np.asarray(x, float), np.asarray(u_a, float)
-        plan = s.ctrl.command(joined, step, x, u_a, s.last_result)
-        r = s.last_result = plan.result
-        self._count_solve(aid, s, step, r)
-        s.u_m = r.u_plan[0]
-        cmd = Command(self.header(step), self.incarnation, step, step, r.u_plan, r.x_plan, plan.x_ref, plan.u_ref,
-                      r.ok, r.solve_ms, predicted)
-        data = codec.encode(cmd)
-        link = self.downlinks.get(aid)
-        if link is None:
-            self.tr.publish(keys.cmd(self.run_id, aid), data)
-        else:
-            at = self.clock.tick_at(step)  # lockstep: sent when the observation (or its virtual arrival) is in
-            if link.send(data, step, at if arrival is None else max(at, arrival)):
-                from cmda.transport.emulated import link_telemetry
-
-                self.tr.publish(keys.telemetry(self.run_id, "link", f"{aid}-down"),
-                                codec.encode(link_telemetry(self.header(step), link)))
-        step_ms = (time.perf_counter() - t_in) * 1e3
-        self.recorder.append({f"{aid}/steps": step, f"{aid}/x_ref": plan.x_ref, f"{aid}/u_ref": plan.u_ref,
-                              f"{aid}/solve_ms": r.solve_ms, f"{aid}/step_ms": step_ms, f"{aid}/ok": r.ok,
-                              f"{aid}/predicted": predicted})
-        s.solves += 1
-        s.solve_ms.append(r.solve_ms)
-        s.step_ms.append(step_ms)
-        active = sum(1 for v in self.served.values() if v.active)
-        tel = CoordinatorTelemetry(self.header(step), aid, r.solve_ms, step_ms, r.ok, predicted, s.mpc_failures,
-                                   active)
-        self.tr.publish(self._k_tel, codec.encode(tel))
+        self._request(Request(aid, s, joined, step, obs.x, u_a, False, arrival, t_in,
+                              self._deadline(step, obs.header.send_time)))
 
     # ----------------------------------------------------------------- drivers
 
@@ -341,19 +317,26 @@ class CoordinatorNode(Membership, NodeBase):
         observations are handled in order; of each agent's observations only the newest is served (the
         older ones are counted as ``superseded``): after a stall the coordinator answers where the agents
         are now, not where they were."""
+        kept = 0.0
         while not self.done and not (stop is not None and stop.is_set()):
             try:
-                batch = [self.inbox.get(timeout=wake)]
+                batch = [self.inbox.get(timeout=0.0 if self._backlog or self._unprepared else wake)]
             except queue.Empty:
+                if self._backlog:
+                    batch = []  # joins waiting from the last turn
+                else:
+                    self.prepare_next()  # idle: the next agent's governor and MPC ahead of its join
+                    batch = None
+            if batch is not None:
+                while True:
+                    try:
+                        batch.append(self.inbox.get_nowait())
+                    except queue.Empty:
+                        break
+                self._turn(batch)
+            if self._monotonic() - kept >= HOUSEKEEPING_S:  # timeouts are seconds: not after every turn of M agents
                 self.housekeeping()
-                continue
-            while True:
-                try:
-                    batch.append(self.inbox.get_nowait())
-                except queue.Empty:
-                    break
-            self._turn(batch)
-            self.housekeeping()
+                kept = self._monotonic()
 
     def _turn(self, batch: list[tuple[str, bytes]]) -> None:
         newest: dict[str, object] = {}
@@ -366,6 +349,8 @@ class CoordinatorNode(Membership, NodeBase):
                 continue
             aid, msg = got
             if isinstance(msg, AgentStatus) or (isinstance(msg, Observation) and msg.final):
+                if isinstance(msg, Observation):
+                    self._backlog.pop(aid, None)
                 if aid in newest and isinstance(msg, Observation):
                     self.safely(self._use, aid, self.served[aid], newest.pop(aid))  # its step before the final
                 self.safely(self.dispatch, aid, msg)
@@ -378,8 +363,23 @@ class CoordinatorNode(Membership, NodeBase):
                     old, msg = msg, old
                 self.served[aid].superseded += 1
             newest[aid] = msg
-        for aid, msg in newest.items():
-            self.safely(self._use, aid, self.served[aid], msg)
+        self._collect = []  # one tick: every agent's newest observation, served together
+        self._join_spent = 0.0
+        waiting, self._backlog = self._backlog, {}
+        try:
+            for aid, (obs, arrival) in waiting.items():  # joins left over from the last turn, unless superseded
+                if aid in newest:
+                    continue
+                if self._join_spent > self.join_budget_s:
+                    self._backlog[aid] = (obs, arrival)  # still waiting (not handled again: O(M) a turn)
+                else:
+                    self.safely(self._on_observation, aid, self.served[aid], obs, arrival)
+            for aid, msg in newest.items():
+                self.safely(self._use, aid, self.served[aid], msg)
+        finally:
+            reqs, self._collect = self._collect, None
+        if reqs:
+            self.safely(self._serve_tick, reqs)
 
     # ----------------------------------------------------------------- outputs
 
