@@ -18,7 +18,8 @@ like loading a plug-in, done once when an agent's MPC is built, never inside a s
   double* w, int mem)`` through ctypes with preallocated buffers (a few microseconds, against
   tens for a CasADi ``Function`` call from Python). Every input and output must be dense (wrap
   outputs in ``casadi.densify``); values are column-major. Returned arrays are fresh copies
-  (``CFunction.views``: the function's own buffers, valid until its next call).
+  (``CFunction.views``: the function's own buffers, valid until its next call; ``CFunction.bind``:
+  an input read from another function's output buffer, no copy).
 """
 
 from __future__ import annotations
@@ -36,6 +37,10 @@ import casadi as ca
 import numpy as np
 
 CFLAGS = ("-O2", "-fPIC", "-shared")
+# the SQP's per-iteration functions: faster at -O3 than at -O2 (a one-off comparison) for a longer
+# compile; IEEE arithmetic either way (no -ffast-math). The other builds (IPOPT's
+# derivatives, cmda check's model bounds: compile time matters there, issue #21) stay at -O2.
+FAST = ("-O3", "-fPIC", "-shared")
 
 
 class CodegenError(RuntimeError):
@@ -83,8 +88,8 @@ def generate_source(name: str, functions: list[ca.Function]) -> str:
     return cg.dump()
 
 
-def source_hash(src: str, cc: str) -> str:
-    key = "\n".join([src, cc, " ".join(CFLAGS), _compiler_id(cc)])
+def source_hash(src: str, cc: str, flags: tuple[str, ...] = CFLAGS) -> str:
+    key = "\n".join([src, cc, " ".join(flags), _compiler_id(cc)])
     return hashlib.sha256(key.encode()).hexdigest()[:20]
 
 
@@ -119,10 +124,24 @@ class CFunction:
         """Inputs: arrays whose ``ravel()`` is the column-major vector of each input (vectors as is)."""
         return tuple(o.copy() for o in self.views(*args))
 
-    def views(self, *args: np.ndarray | float) -> list[np.ndarray]:
-        """As a call, but the outputs are the function's own buffers: valid until its next call."""
-        for buf, a in zip(self._in, args, strict=True):
-            buf[:] = np.ravel(a)
+    def bind(self, i: int, array: np.ndarray) -> None:
+        """Read input ``i`` from ``array`` itself (e.g. another function's output buffer), no copy:
+        pass ``None`` for it in :meth:`views`. ``array``: float64, C-contiguous, of the input's size."""
+        r, c = self.shape_in[i]
+        if array.dtype != np.float64 or not array.flags.c_contiguous or array.size != r * c:
+            raise ValueError(f"{self.name}: input {i} needs {r * c} contiguous float64 values")
+        self._in[i] = array
+        self._arg[i] = array.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
+
+    def views(self, *args: np.ndarray | float | None) -> list[np.ndarray]:
+        """As a call, but the outputs are the function's own buffers: valid until its next call.
+        ``None``, or the bound array itself: that input is not copied."""
+        if len(args) != len(self._in):
+            raise TypeError(f"{self.name}: {len(self._in)} inputs expected, got {len(args)}")
+        for buf, a in zip(self._in, args):
+            if a is None or a is buf:
+                continue
+            buf[:] = a.reshape(-1) if isinstance(a, np.ndarray) else np.ravel(a)  # reshape: ravel, minus a call
         if self._fn(self._arg, self._res, self._iw_p, self._w_p, 0) != 0:
             raise CodegenError(f"{self.name} returned an error")
         return self._out
@@ -138,10 +157,11 @@ class CompiledLibrary:
         return self.functions[name]
 
 
-def compile_source(name: str, src: str, *, cache: str | os.PathLike[str] | None = None) -> tuple[Path, bool]:
+def compile_source(name: str, src: str, *, cache: str | os.PathLike[str] | None = None,
+                   flags: tuple[str, ...] = CFLAGS) -> tuple[Path, bool]:
     """Compile C source to ``<cache>/<name>-<hash>.so`` unless that file exists; returns (path, rebuilt)."""
     cc = compiler()
-    h = source_hash(src, cc)
+    h = source_hash(src, cc, flags)
     d = cache_dir(cache)
     so = d / f"{name}-{h}.so"
     if so.exists():
@@ -150,7 +170,7 @@ def compile_source(name: str, src: str, *, cache: str | os.PathLike[str] | None 
         c_file = Path(tmp) / f"{name}.c"
         c_file.write_text(src)
         tmp_so = Path(tmp) / f"{name}.so"
-        cmd = [cc, *CFLAGS, "-o", str(tmp_so), str(c_file), "-lm"]
+        cmd = [cc, *flags, "-o", str(tmp_so), str(c_file), "-lm"]
         try:
             r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, check=False)
         except (OSError, subprocess.SubprocessError) as exc:
@@ -161,10 +181,10 @@ def compile_source(name: str, src: str, *, cache: str | os.PathLike[str] | None 
     return so, True
 
 
-def compile_functions(name: str, functions: list[ca.Function], *,
-                      cache: str | os.PathLike[str] | None = None) -> CompiledLibrary:
+def compile_functions(name: str, functions: list[ca.Function], *, cache: str | os.PathLike[str] | None = None,
+                      flags: tuple[str, ...] = CFLAGS) -> CompiledLibrary:
     """Generate C for ``functions``, compile (or reuse the cached build) and load it."""
-    so, rebuilt = compile_source(name, generate_source(name, functions), cache=cache)
+    so, rebuilt = compile_source(name, generate_source(name, functions), cache=cache, flags=flags)
     lib = ctypes.CDLL(str(so))
     return CompiledLibrary(so, rebuilt, {f.name(): CFunction(lib, f) for f in functions})
 
