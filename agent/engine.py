@@ -39,6 +39,16 @@ _DUE_TOL = 1e-12  # an emulated copy due exactly at the cutoff is in time
 
 
 @dataclass(frozen=True)
+class Pending:
+    """A step chosen but not yet applied (:meth:`AgentEngine.prepare`): the state it starts from and ``u^m``."""
+
+    s0: AgentState
+    sel: buf.Selection
+    received: bool
+    deadline_missed: bool
+
+
+@dataclass(frozen=True)
 class StepReport:
     """What one step did: the fields of :class:`cmda.wire.messages.AgentTelemetry` but the header."""
 
@@ -182,6 +192,13 @@ class AgentEngine:
     def advance(self, *, received: bool, deadline_missed: bool = False) -> StepReport:
         """Apply one step with the best available ``u^m``; ``received``: the command for this step arrived
         in its window; ``deadline_missed``: the window closed by its deadline."""
+        pending = self.prepare(received=received, deadline_missed=deadline_missed)
+        return self.complete(pending, *step(self.params, pending.s0, pending.sel.u_m, pending.sel.apply_adaptive))
+
+    def prepare(self, *, received: bool, deadline_missed: bool = False) -> Pending:
+        """The first half of :meth:`advance`: choose ``u^m`` and count. The core step of the returned
+        :class:`Pending` (``agent.core.step``, or ``step_batch`` over many agents: agent/host.py) goes to
+        :meth:`complete`."""
         t, m = self.state.step, self.params.model.m
         mode = "hold" if self.fallback == "feedback" else self.fallback
         sel = buf.select(self.plan, t, mode, self.last_u_m, m, self.use_buffer, x=self.state.x, gain=self.plan_gain)
@@ -199,8 +216,12 @@ class AgentEngine:
             self.plan_steps += 1
         elif sel.source == buf.FALLBACK:
             self.fallback_steps += 1
-        s0 = self.state
-        self.state, out = step(self.params, s0, sel.u_m, sel.apply_adaptive)
+        return Pending(self.state, sel, received, deadline_missed)
+
+    def complete(self, pending: Pending, state: AgentState, out: StepOutput) -> StepReport:
+        """The second half of :meth:`advance`: take the core step's result, record it."""
+        s0, sel = pending.s0, pending.sel
+        self.state = state
         if not np.all(np.isfinite(out.K_next)):  # keep the weights finite: skip a non-finite update
             self.nonfinite_inputs += 1
             self.state = AgentState(self.state.step, self.state.x, s0.K)
@@ -209,7 +230,7 @@ class AgentEngine:
         if len(self.sent_at) > SENT_KEPT:  # observations whose command never came (lost): forget the oldest
             for k in sorted(self.sent_at)[:-SENT_KEPT // 2]:
                 del self.sent_at[k]
-        return self._record(s0, out, sel, received, deadline_missed)
+        return self._record(s0, out, sel, pending.received, pending.deadline_missed)
 
     def _record(self, s0: AgentState, out: StepOutput, sel: buf.Selection, received: bool,
                 deadline_missed: bool) -> StepReport:

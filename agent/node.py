@@ -38,6 +38,7 @@ from agent.buffer import FALLBACK
 from agent.contact import Contact
 from agent.core import AgentParams
 from agent.engine import AgentEngine
+from agent.hosting import Hosted
 from agent.records import Records
 from cmda.models import ancillary_gain
 from cmda.node.base import NodeBase
@@ -54,11 +55,14 @@ STATUS_PERIOD_S = 1.0  # while lost, the status is repeated this often (a restar
 STALL_PERIODS = 2      # realtime: a tick overdue by more than this many periods is a stall of this process
 
 
-class AgentNode(Contact, Records, NodeBase):
+class AgentNode(Contact, Records, Hosted, NodeBase):
     def __init__(self, exp: Experiment, agent_id: str, transport: Transport, run_id: str, *,
                  clock: Clock | None = None, adapt: bool = True, steps: int | None = None, uplink: Any = None,
-                 state_file: Path | None = None, monotonic: Any = time.monotonic, record_dir: Path | None = None):
+                 state_file: Path | None = None, monotonic: Any = time.monotonic, record_dir: Path | None = None,
+                 inbox: Any = None):
         super().__init__(run_id, agent_id, monotonic=monotonic)
+        if inbox is not None:  # a host's (agent/host.py): its put also wakes the host
+            self.inbox = inbox
         self.exp, self.tr = exp, transport
         self.spec = spec = exp.agent(agent_id)
         rt = exp.runtime
@@ -93,6 +97,10 @@ class AgentNode(Contact, Records, NodeBase):
         self._k_down = f"{agent_id}/down"
         self._started = False
         self._open: int | None = None  # the step whose window is open (its observation is out)
+        self.batched = False  # hosted (agent/host.py): a closed window's step waits in _pending for the host
+        self._pending: tuple[bool, bool] | None = None  # (received, deadline_missed) of the step to apply
+        self._heard_at = 0.0  # monotonic time of the last message or opened window (the host's silence check)
+        self._done_at: float | None = None
         self._k_cmd = keys.cmd(run_id, agent_id)
         self._k_obs = keys.obs(run_id, agent_id)
         self._k_tel = keys.telemetry(run_id, "agent", agent_id)
@@ -156,16 +164,22 @@ class AgentNode(Contact, Records, NodeBase):
 
     def _open_window(self) -> None:
         self._open = self.engine.step
-        self._opened_at = self._monotonic()
+        self._opened_at = self._heard_at = self._monotonic()
         self._publish_obs()
 
     def _deadline(self, t: int) -> float | None:
         return None if t == 0 else self.clock.deadline(t)  # the join waits for the governor
 
     def _close(self, *, received: bool, deadline_missed: bool = False) -> None:
-        """The window of the current step has closed: apply the step and publish what follows."""
+        """The window of the current step has closed: apply the step and publish what follows (hosted: the
+        step is left pending for the host, which applies many agents' steps at once, agent/hosting.py)."""
+        if self.batched:
+            self._pending = (received, deadline_missed)
+            return
+        self._closed(self.engine.advance(received=received, deadline_missed=deadline_missed))
+
+    def _closed(self, report: Any) -> None:
         t, self._open = self._open, None
-        report = self.engine.advance(received=received, deadline_missed=deadline_missed)
         self._record()
         self._persist()
         self.tr.publish(self._k_tel, codec.encode(report.telemetry(self.header(report.step))))
@@ -192,8 +206,10 @@ class AgentNode(Contact, Records, NodeBase):
         self.engine.finish()
         self._publish_obs(final=True)
         self.done = True
+        self._done_at = self._monotonic()
 
     def _on_message(self, key: str, payload: bytes) -> None:
+        self._heard_at = self._monotonic()
         if key.startswith(TOKEN):
             return self._on_token(key[len(TOKEN):], payload == b"1")
         msg = self.accept(payload, (Command, Envelope, FallbackLaw, FinalAck), sender=keys.COORDINATOR,
@@ -283,6 +299,8 @@ class AgentNode(Contact, Records, NodeBase):
         """One turn of the loop: open the next window at its tick, close the open one at its deadline, or
         handle one message. ``timeout`` None never blocks and returns None when nothing is due;
         otherwise it is how long the coordinator may stay silent while a window waits without deadline."""
+        if self._pending is not None:  # hosted: nothing happens until the host has applied the step
+            return None
         t = self.engine.step
         if self._open is None:  # between windows: the tick of t
             tick = self.clock.tick_at(t)

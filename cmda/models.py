@@ -126,11 +126,24 @@ class Features:
     phi: ca.Function
     time_dependent: bool
     _np: Callable[[np.ndarray, float], np.ndarray] | None = field(default=None, repr=False, compare=False)
+    # phi of stacked states: (n x d, n times) -> n x q (None: one call per row)
+    _np_batch: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = field(default=None, repr=False, compare=False)
 
     def __call__(self, x: np.ndarray, t: float) -> np.ndarray:
         if self._np is not None:
             return self._np(x, t)
         return np.asarray(self.phi(x, t), dtype=float).reshape(self.q)
+
+    @property
+    def batched(self) -> bool:
+        """:meth:`batch` is one vectorized call (not a loop over the rows)."""
+        return self._np_batch is not None
+
+    def batch(self, X: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """``phi`` of every row of ``X`` (``n x d``) at the times ``t`` (``n``): ``n x q``."""
+        if self._np_batch is not None:
+            return self._np_batch(X, t)
+        return np.array([self(x, float(ti)) for x, ti in zip(X, t)], dtype=float).reshape(len(X), self.q)
 
 
 @dataclass(frozen=True)
@@ -288,7 +301,11 @@ def wingrock_features(threshold: float, input_scale: float = 1.0, output_scale: 
         x1, x2 = s_in * x[0], s_in * x[1]
         return s_out * np.clip(np.array(wingrock_beta(x1, x2, abs), dtype=float), -c, c)
 
-    return Features("wingrock", 2, 5, f.phi, False, _np=fast)
+    def fast_batch(X: np.ndarray, t: np.ndarray) -> np.ndarray:  # the same numbers, row by row
+        x1, x2 = s_in * X[:, 0], s_in * X[:, 1]
+        return s_out * np.clip(np.stack(wingrock_beta(x1, x2, np.abs), axis=1), -c, c)
+
+    return Features("wingrock", 2, 5, f.phi, False, _np=fast, _np_batch=fast_batch)
 
 
 def plugin_features(spec: str, d: int, q: int, params: dict[str, Any], time_dependent: bool = True) -> Features:

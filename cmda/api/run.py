@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Iterator, Literal, Mapping, Sequence
 
-from cmda.api.experiment import Experiment
+from cmda.api.experiment import Experiment, ScenarioError
 from cmda.api.result import SCENARIO_FILE, Comparison, Result
 
 if TYPE_CHECKING:
@@ -112,6 +112,17 @@ def _scenario_file(experiment: Experiment, tmp: Path) -> Path:
     return p
 
 
+def _with_count(experiment: Experiment, agents: int) -> Experiment:
+    """The experiment with ``M = agents`` generated agents (its ``agents`` must be a generator)."""
+    if not isinstance(experiment.data.get("agents"), Mapping):
+        raise ArgumentError("agents", f"expected a scenario whose agents are generated (agents: {{count: M, ...}}, "
+                            f"e.g. scenarios/swarm.yaml), got {experiment.source} with a list of agents")
+    try:
+        return experiment.replace(agents={"count": int(agents)})
+    except ScenarioError as exc:
+        raise ArgumentError("agents", exc.message) from None
+
+
 def _validate(experiment: Experiment, *, out: str | Path | None, transport: str, clock: str, steps: int | None,
               seed: int | None, time_scale: float, viewer: str, save: bool) -> None:
     if not isinstance(experiment, Experiment):
@@ -141,7 +152,7 @@ def run(experiment: Experiment, *, out: str | Path | None = None, transport: Tra
         clock: Clock = "lockstep", time_scale: float = 1.0, viewer: Viewer = "save",
         keep_viewer: bool | None = None, zenoh_config: str | None = None, replay_links: str | Path | None = None,
         quiet: bool = False, allow_degraded: bool = False, insecure: bool = False,
-        save: bool = True) -> Result | Comparison:
+        save: bool = True, agents: int | None = None, agents_per_process: int | None = None) -> Result | Comparison:
     """Run an experiment, write its run folder and return its :class:`Result` (a :class:`Comparison` with
     ``compare=True``): what ``cmda run`` does, with the same arguments and defaults (``--time-scale`` is
     ``time_scale``, ``--no-adapt`` is ``adapt=False``).
@@ -162,7 +173,11 @@ def run(experiment: Experiment, *, out: str | Path | None = None, transport: Tra
       of an earlier run folder; ``insecure``: Zenoh without TLS and access control (said on stderr);
     - ``quiet``: no assumption table, no progress (a bar in a terminal, a line every few seconds otherwise);
     - ``allow_degraded``: a ``degraded`` verdict counts as success in :attr:`Result.exit_status`;
-    - ``save=False`` (Python only): write no run folder, keep the results in memory (``out`` must be None).
+    - ``save=False`` (Python only): write no run folder, keep the results in memory (``out`` must be None);
+    - ``agents``: ``M`` of a scenario whose agents are generated (``agents: {count: ...}``, e.g.
+      scenarios/swarm.yaml); ``agents_per_process``: over Zenoh, agents hosted per process (default: the
+      scenario's ``runtime.agents_per_process``, ``auto``: one each up to 16 agents, else 4 hosts;
+      cmda.harness.packing).
 
     Raises :class:`ArgumentError` (a ``ValueError``) for a bad argument and :class:`RunError` for a run
     that produced no result. A run that produced a result is returned whatever its verdict
@@ -175,13 +190,14 @@ def run(experiment: Experiment, *, out: str | Path | None = None, transport: Tra
     return _run(experiment, out=out, transport=transport, adapt=adapt, compare=compare, steps=steps, seed=seed,
                 clock=clock, time_scale=time_scale, viewer=viewer, keep_viewer=keep_viewer, zenoh_config=zenoh_config,
                 replay_links=replay_links, quiet=quiet, allow_degraded=allow_degraded, insecure=insecure, save=save,
-                live=None)
+                live=None, agents=agents, agents_per_process=agents_per_process)
 
 
 def _run(experiment: Experiment, *, out: str | Path | None, transport: str, adapt: bool, compare: bool,
          steps: int | None, seed: int | None, clock: str, time_scale: float, viewer: str, keep_viewer: bool | None,
          zenoh_config: str | None, replay_links: str | Path | None, quiet: bool, allow_degraded: bool,
-         insecure: bool, save: bool, live: Mapping[str, Any] | None) -> Result | Comparison:
+         insecure: bool, save: bool, live: Mapping[str, Any] | None, agents: int | None = None,
+         agents_per_process: int | None = None) -> Result | Comparison:
     """:func:`run`; ``live``: per mode, the notebook viewer already shown (:func:`cmda.start`)."""
     from cmda.harness import assumptions, build
     from cmda.harness.execute import RunFailed, execute, replay_dir
@@ -190,6 +206,10 @@ def _run(experiment: Experiment, *, out: str | Path | None, transport: str, adap
 
     _validate(experiment, out=out, transport=transport, clock=clock, steps=steps, seed=seed, time_scale=time_scale,
               viewer=viewer, save=save)
+    if agents is not None:
+        experiment = _with_count(experiment, agents)
+    if agents_per_process is not None and int(agents_per_process) < 1:
+        raise ArgumentError("agents_per_process", f"expected >= 1, got {agents_per_process}")
     node_source = experiment
     if seed is not None:
         experiment = experiment.with_seed(int(seed))
@@ -251,6 +271,7 @@ def _run(experiment: Experiment, *, out: str | Path | None, transport: str, adap
                                 time_scale=time_scale, steps=steps, viewer=viewer, zenoh_config=zenoh_config,
                                 replay_links=replay[mode], designs=designs, progress=None if quiet else update,
                                 poll=bar.poll, keep_viewer=keep, insecure=insecure,
+                                agents_per_process=agents_per_process,
                                 notebook=(live or {}).get(mode))
                 except BaseException:
                     bar.close(done=False)

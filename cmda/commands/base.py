@@ -32,16 +32,22 @@ class ExitCode(IntEnum):
     INTERRUPTED = 130
 
 
-def load_experiment(path: str, seed: int | None = None) -> Any:
-    """The resolved experiment of a scenario file, with ``--seed`` applied; errors are one line."""
+def load_experiment(path: str, seed: int | None = None, *, agents: str | None = None, flag: str = "--id",
+                    count: int | None = None) -> Any:
+    """The resolved experiment of a scenario file, with ``--seed`` applied; errors are one line.
+    ``agents``: resolve only this selection (``a1-a500,a7``; a bad one is one line naming ``flag``);
+    ``count``: ``M`` of generated agents (``--agents``)."""
     from cmda.scenario.errors import ScenarioError
     from cmda.scenario.experiment import with_seed
+    from cmda.scenario.ids import SelectionError
     from cmda.scenario.load import load_experiment as _load
 
     try:
-        exp = _load(path)
+        exp = _load(path, agents, count)
     except ScenarioError as exc:
         raise CliError(str(exc)) from None
+    except SelectionError as exc:
+        raise CliError(f"{flag}: {exc}") from None
     return with_seed(exp, seed) if seed is not None else exp
 
 
@@ -167,10 +173,11 @@ def open_zenoh(name: str, args: argparse.Namespace, *, listen_default: list[str]
 
 def load_certs(args: argparse.Namespace) -> Any:
     """The certificate directory of ``--tls DIR`` (one line for the user if it is not one)."""
+    from cmda.transport.certs import with_host_agents
     from cmda.transport.security import load_run_certs
 
     try:
-        return load_run_certs(args.tls)
+        return with_host_agents(load_run_certs(args.tls))  # the agents of each host certificate, read from it
     except (OSError, ValueError) as exc:
         raise CliError(str(exc)) from None
 

@@ -26,27 +26,38 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="observers (read-only telemetry), comma-separated (default: dashboard)")
     p.add_argument("--hosts", default="", metavar="H1,H2",
                    help="the coordinator's addresses or DNS names the others dial, besides localhost and 127.0.0.1")
+    p.add_argument("--host", action="append", default=[], metavar="NAME=IDS", dest="agent_hosts",
+                   help="an agent host: one certificate host-NAME for the agents IDS (a1-a250,a7), which it hosts in "
+                        "one process (cmda agent --id IDS --host NAME); repeatable; those agents get no certificate "
+                        "of their own")
     p.add_argument("--days", type=float, default=30.0, help="validity in days (default 30)")
     p.add_argument("--keep-ca-key", action="store_true",
                    help="also write ca.key (mode 0600), to add certificates later; by default it is discarded")
 
 
 def run(args: argparse.Namespace) -> int:
+    from cmda.scenario.ids import expand
     from cmda.transport.certs import DEFAULT_HOSTS, write_run_certs
 
-    agents, observers, hosts = _names(args.agents), _names(args.observers), _names(args.hosts)
+    agents, observers, hosts = expand(args.agents), _names(args.observers), _names(args.hosts)
     if not agents:
         raise CliError("--agents: expected a comma-separated list of agent ids, e.g. a1,a2, got none")
+    groups = {}
+    for spec in args.agent_hosts:
+        name, sep, ids = spec.partition("=")
+        if not sep or not name or not expand(ids):
+            raise CliError(f"--host: expected NAME=IDS (e.g. h1=a1-a250), got {spec!r}")
+        groups[name] = expand(ids)
     if not args.days > 0:
         raise CliError(f"--days: expected > 0, got {args.days:g}")
     try:
         rc = write_run_certs(Path(args.dir), agents, observers, hosts=hosts, days=args.days,
-                             keep_ca_key=args.keep_ca_key)
+                             keep_ca_key=args.keep_ca_key, agent_hosts=groups)
     except (OSError, ValueError) as exc:
         raise CliError(str(exc)) from None
     kept = "its private key is in ca.key (0600)" if args.keep_ca_key else "its private key was not kept"
     print(f"wrote {rc.ca} (the run's CA; {kept})")
-    for n in (rc.coordinator, *rc.agents.values(), *rc.observers.values()):
+    for n in (rc.coordinator, *rc.agents.values(), *rc.hosts.values(), *rc.observers.values()):
         print(f"  {n.identity:28s} {n.cert.name}  {n.key.name} (0600)")
     print(f"subjectAltName of every certificate: {', '.join(dict.fromkeys((*DEFAULT_HOSTS, *hosts)))}")
     print("copy ca.pem and a node's own .pem and .key to its host; never another node's key")

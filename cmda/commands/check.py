@@ -14,12 +14,13 @@ from cmda.commands.base import CliError, ExitCode, design, load_experiment
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario")
+    p.add_argument("--agents", type=int, metavar="M", help="M agents, for a scenario whose agents are generated")
 
 
 def run(args: argparse.Namespace) -> int:
     from cmda.harness import assumptions, build
 
-    exp = load_experiment(args.scenario)
+    exp = load_experiment(args.scenario, count=args.agents)
     designs = design(exp)
     try:
         refs = build.references(exp, designs)

@@ -42,6 +42,11 @@ def add_arguments(r: argparse.ArgumentParser) -> None:
                    help="no progress, no assumption table (progress: a bar in a terminal, else a line every few s)")
     r.add_argument("--allow-degraded", action="store_true",
                    help="exit 0 when the verdict is 'degraded' (a valid run that did not go as designed)")
+    r.add_argument("--agents", type=int, metavar="M",
+                   help="M agents, for a scenario whose agents are generated (e.g. scenarios/swarm.yaml)")
+    r.add_argument("--agents-per-process", type=int, metavar="N",
+                   help="over Zenoh: host N agents per process on one Zenoh session (default: the scenario's "
+                        "runtime.agents_per_process, auto: one each up to 16 agents, else 4 processes)")
     r.add_argument("--insecure", action="store_true",
                    help="over Zenoh: plain TCP peers, no certificates, no access control (default: an ephemeral CA, "
                         "mutual TLS and the run's access-control list; docs/security.md)")

@@ -50,7 +50,8 @@ def execute(exp: Experiment, scenario_path: Path, work: Path, *, mode: str, tran
             time_scale: float, steps: int | None, viewer: str, zenoh_config: str | None,
             replay_links: str | None = None, designs: Mapping[str, AgentDesign] | None = None,
             progress: Callable[[int], None] | None = None, poll: Callable[[], None] | None = None,
-            keep_viewer: bool = False, insecure: bool = False, notebook: Any = None) -> ModeResult:
+            keep_viewer: bool = False, insecure: bool = False, notebook: Any = None,
+            agents_per_process: int | None = None) -> ModeResult:
     """Run ``mode`` of ``exp`` with its records in ``work/nodes``; raises :class:`RunFailed`.
 
     ``progress(k)`` is called with the number of steps every agent has completed (in-process:
@@ -96,7 +97,8 @@ def execute(exp: Experiment, scenario_path: Path, work: Path, *, mode: str, tran
         launch = Launch(scenario_path, run_id, work, adapt=adapt, steps=steps, clock=clock, time_scale=time_scale,
                         viewer="save" if viewer == "notebook" else viewer, zenoh_config=zenoh_config,
                         seed=exp.seed, replay_links=replay_links, keep_viewer=keep_viewer, insecure=insecure,
-                        restart=rt.restart, timeout=timeout)
+                        restart=rt.restart, timeout=timeout,
+                        agents_per_process=agents_per_process or rt.agents_per_process)
         try:
             launch.run([a.id for a in exp.agents], on_progress=poll, on_step=progress)
         except LaunchFailed as exc:

@@ -9,6 +9,7 @@ states, inputs and features with the scenario's names and units (``names:``; wit
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import matplotlib
@@ -33,10 +34,16 @@ def _save(fig: Figure, path: Path) -> None:
     tmp.replace(path)
 
 
+FIGURE_AGENTS = 12  # a run folder holds the figures of at most this many agents (the first ones): a swarm's
+# thousand agents would be 3000 PNGs and minutes of matplotlib (the fleet is the dashboard's, issue #22)
+
+
 def write_figures(out: Path, exp: Experiment, traj: dict[str, np.ndarray], *,
                   baseline: dict[str, np.ndarray] | None = None) -> list[Path]:
+    """The figures of the first :data:`FIGURE_AGENTS` agents into ``out`` (``Result.figures()`` has any)."""
     paths = []
-    for name, fig in make_figures(exp, traj, baseline=baseline).items():
+    shown = replace(exp, agents=exp.agents[:FIGURE_AGENTS])
+    for name, fig in make_figures(shown, traj, baseline=baseline).items():
         p = out / f"{name}.png"
         _save(fig, p)
         paths.append(p)

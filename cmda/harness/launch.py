@@ -80,6 +80,7 @@ class Launch:
     keep_viewer: bool = True  # serve: keep the web viewer up after the run until Ctrl-C
     insecure: bool = False    # plain TCP peers instead of mutual TLS + ACL
     restart: object | None = None  # the scenario's RestartPolicy (None: no restarts)
+    agents_per_process: int | None = None  # None: auto (cmda.harness.packing)
     children: list[Child] = field(default_factory=list)
     restarted: list[dict] = field(default_factory=list)  # what the supervisor restarted (logs/launcher.json)
     keys: dict = field(default_factory=dict)  # identity -> private key PEM (in memory only, secured runs)
@@ -93,6 +94,10 @@ class Launch:
         return [sys.executable, "-m", "cmda.cli", *args]
 
     def build(self, agent_ids: list[str]) -> str:
+        from cmda.harness.packing import pack
+        from cmda.scenario.ids import compact
+
+        groups = pack(agent_ids, self.agents_per_process)
         port = free_port()
         nodes = self.work / "nodes"
         logs = self.work / "logs"
@@ -107,7 +112,8 @@ class Launch:
             # the private keys stay in this process: each node gets its own on a pipe when it (re)starts; the
             # observer identity of the dashboard exists only when a dashboard runs
             observers = ["launcher", *(["dashboard"] if self.viewer != "none" else [])]
-            self.certs = write_run_certs(self.certs_dir, agent_ids, observers, days=2, keys=self.keys)
+            self.certs = write_run_certs(self.certs_dir, agent_ids, observers, days=2, keys=self.keys,
+                                         agent_hosts={g.host: g.agents for g in groups if g.host is not None})
             sec = ["--tls", str(self.certs_dir)]
             dash_sec = [*sec, "--observer", "dashboard"]
         common = ["--run-id", self.run_id, *sec]
@@ -139,14 +145,16 @@ class Launch:
                 dash += ["--zenoh-config", self.zenoh_config]
             self.children.append(Child("dashboard", dash, logs / "dashboard.log", critical=False,
                                        key=self.keys.get("observer-dashboard")))
-        for aid in agent_ids:
-            args = self._cli("agent", str(self.scenario), "--id", aid, *common, "--connect", endpoint,
+        for g in groups:  # one process per agent, or hosts of many (a host killed: all of its agents restart)
+            state = (["--state-file", str(self.work / "state" / f"agent-{g.agents[0]}.npz")] if g.host is None else
+                     ["--host", g.host, "--state-dir", str(self.work / "state")])
+            args = self._cli("agent", str(self.scenario), "--id", compact(g.agents), *common, "--connect", endpoint,
                              "--record-dir", str(nodes), "--clock", self.clock, "--time-scale", str(self.time_scale),
-                             "--state-file", str(self.work / "state" / f"agent-{aid}.npz"), *extra, *awaiting)
+                             *state, *extra, *awaiting)
             if self.steps is not None:
                 args += ["--steps", str(self.steps)]
-            self.children.append(Child(f"agent {aid}", args, logs / f"agent-{aid}.log",
-                                       key=self.keys.get(f"agent-{aid}")))
+            identity = f"agent-{g.agents[0]}" if g.host is None else f"host-{g.host}"
+            self.children.append(Child(g.name, args, logs / g.log, key=self.keys.get(identity)))
         return endpoint
 
     @property

@@ -119,6 +119,7 @@ class RuntimePolicy:
     rejoin_timeout: float = 60.0      # a lost agent is given up after this long [s]
     restart: RestartPolicy = RestartPolicy()
     plan_feedback: bool = True        # plan elements applied about their planned state (agent/buffer.py)
+    agents_per_process: int | None = None  # cmda run: agents per agent process (None: auto, cmda.harness.packing)
 
 
 @dataclass(frozen=True)

@@ -15,16 +15,19 @@ number (the schema is strict; ``links:`` has no boolean key at all).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import yaml
 from pydantic import ValidationError
 
+from cmda.scenario import ids
 from cmda.scenario.errors import ScenarioError, brief, clip
 from cmda.scenario.experiment import Experiment
+from cmda.scenario.generate import agent_ids
 from cmda.scenario.resolve import resolve
-from cmda.scenario.schema import ScenarioCfg
+from cmda.scenario.schema import AGENT_GENERATOR, AGENT_LIST, ScenarioCfg
 from cmda.scenario.yamlsafe import MAX_FILE_BYTES, YamlLimit, load_yaml
 from netem.config import LinksConfig
 
@@ -54,7 +57,8 @@ def _loc(loc: tuple[Any, ...], data: Any = None) -> str:
             out += ("." if out else "") + part
         elif isinstance(part, str) and isinstance(node, dict) and not any(c in part for c in "[]()',"):
             # a key that is missing or unknown: still name it, it is where the problem is
-            if part not in ("float", "int", "str", "bool", "none", "function-after", "function-before"):
+            if part not in ("float", "int", "str", "bool", "none", "function-after", "function-before", AGENT_LIST,
+                            AGENT_GENERATOR):
                 out += ("." if out else "") + part
                 node = None
     return out
@@ -110,8 +114,13 @@ def _precheck(data: dict[str, Any], source: str) -> None:
                 raise ScenarioError(source, p, f"expected a number or a name, got a boolean ({v!r})")
 
 
-def parse_experiment(data: Any, source: str = "<scenario>") -> Experiment:
-    """A scenario given as a parsed mapping (what ``yaml.safe_load`` returns)."""
+def parse_experiment(data: Any, source: str = "<scenario>", agents: str | Sequence[str] | None = None) -> Experiment:
+    """A scenario given as a parsed mapping (what ``yaml.safe_load`` returns).
+
+    ``agents``: resolve only these agents (a selection such as ``"a1-a500,a7"``, checked against the
+    scenario's ids: :class:`cmda.scenario.ids.SelectionError`, or a list of ids); the experiment then
+    holds only them (with their indices in the scenario). A process that hosts some agents parses
+    only what it needs: the others are neither drawn nor built."""
     if not isinstance(data, dict):
         raise ScenarioError(source, "", f"expected a mapping at the top level, got {type(data).__name__}")
     _precheck(data, source)
@@ -128,7 +137,14 @@ def parse_experiment(data: Any, source: str = "<scenario>") -> Experiment:
             raise ScenarioError(source, "links." + e.path if e.path else "links", e.message) from None
         except ValueError as err:
             raise ScenarioError(source, "links", clip(str(err))) from None
-    return resolve(cfg, source, links)
+    only = None
+    if agents is not None:
+        all_ids = agent_ids(cfg)
+        only = ids.select(agents, all_ids) if isinstance(agents, str) else list(agents)
+        unknown = [a for a in only if a not in set(all_ids)]
+        if unknown:
+            raise ids.SelectionError(f"expected agents of the scenario ({ids.describe(all_ids)}), got {unknown[0]!r}")
+    return resolve(cfg, source, links, only)
 
 
 def read_scenario_data(path: str | Path) -> tuple[Any, str]:
@@ -157,7 +173,14 @@ def read_scenario_data(path: str | Path) -> tuple[Any, str]:
     return data, source
 
 
-def load_experiment(path: str | Path) -> Experiment:
-    """Read, validate and resolve a scenario file."""
+def load_experiment(path: str | Path, agents: str | Sequence[str] | None = None,
+                    count: int | None = None) -> Experiment:
+    """Read, validate and resolve a scenario file (``agents``: only those, see :func:`parse_experiment`;
+    ``count``: ``M`` of a generator, ``agents.count``)."""
     data, source = read_scenario_data(path)
-    return parse_experiment(data, source)
+    if count is not None:
+        if not isinstance(data, dict) or not isinstance(data.get("agents"), dict):
+            raise ScenarioError(source, "agents", f"expected generated agents (agents: {{count: M, ...}}) to set "
+                                                  f"their count to {count}, got a list of agents")
+        data = {**data, "agents": {**data["agents"], "count": int(count)}}
+    return parse_experiment(data, source, agents)

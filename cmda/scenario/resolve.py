@@ -7,6 +7,7 @@ is checked here once, with the YAML path in the error, and never again downstrea
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +15,7 @@ import numpy as np
 
 from cmda import models as M
 from cmda.models import Box
+from cmda.scenario import generate
 from cmda.scenario.errors import ScenarioError, brief
 from cmda.scenario.experiment import (
     MAX_WEIGHT_SPREAD,
@@ -240,9 +242,10 @@ def _dims(model: Any) -> tuple[int, int]:
 
 def _check_sizes(cfg: ScenarioCfg, source: str) -> None:
     """Products of sizes that decide how much is built (checked before any model or solver exists)."""
-    for i, a in enumerate(cfg.agents):
-        d, m = _dims(a.model or cfg.model)
-        where = f"agents[{i}].model" if a.model is not None else "model"
+    own = [a.model for a in cfg.agents] if isinstance(cfg.agents, list) else [None]  # a generator: the scenario's
+    for i, model in enumerate(own):
+        d, m = _dims(model or cfg.model)
+        where = f"agents[{i}].model" if model is not None else "model"
         N, Ng = cfg.mpc.horizon, cfg.governor.horizon
         if N * d > MAX_MPC_STATE_ROWS or N * m > MAX_MPC_INPUTS:
             raise ScenarioError(source, "mpc.horizon", f"expected mpc.horizon x state dimension <= {MAX_MPC_STATE_ROWS}"
@@ -252,27 +255,45 @@ def _check_sizes(cfg: ScenarioCfg, source: str) -> None:
                                 f"<= {MAX_GOVERNOR_VARS}, got {Ng} x {d + m} ({where})")
 
 
-def resolve(cfg: ScenarioCfg, source: str, links: Any = None) -> Experiment:
-    """Build every agent's arrays, models and settings once; raise :class:`ScenarioError` on the first problem."""
+def resolve(cfg: ScenarioCfg, source: str, links: Any = None, only: Sequence[str] | None = None) -> Experiment:
+    """Build every agent's arrays, models and settings once; raise :class:`ScenarioError` on the first problem.
+
+    ``only``: resolve just these agents (ids of the scenario; a process hosting them needs no other); the
+    others are neither drawn nor built. Agents that share the scenario's model, features and constraints
+    share one :class:`~cmda.models.Model` and :class:`~cmda.models.Features` object (built once: M agents
+    cost one model, and hosts batch agents of one model, agent/host.py).
+    """
     _check_sizes(cfg, source)
+    ids = generate.agent_ids(cfg)
+    seen: set[str] = set()
+    for i, aid in enumerate(ids):
+        if aid in seen:
+            raise ScenarioError(source, f"agents[{i}].id", f"expected a unique id, got a second {aid!r}")
+        seen.add(aid)
     G = cfg.adaptation.Gamma
     agents: list[AgentSpec] = []
-    seen: set[str] = set()
     Gamma = None
-    for i, a in enumerate(cfg.agents):
-        p = f"agents[{i}]"
-        if a.id in seen:
-            raise ScenarioError(source, f"{p}.id", f"expected a unique id, got a second {a.id!r}")
-        seen.add(a.id)
+    shared: dict[Any, Any] = {}  # built once for every agent that uses the scenario's own configuration
+
+    def once(key: Any, build: Any) -> Any:
+        if key not in shared:
+            shared[key] = build()
+        return shared[key]
+
+    for i, p, a in generate.entries(cfg, source, only):
         mpath = f"{p}.model" if a.model is not None else "model"
-        model = _build_model(a.model or cfg.model, cfg.dt, mpath, source)
+        model = (_build_model(a.model, cfg.dt, mpath, source) if a.model is not None else
+                 once("model", lambda: _build_model(cfg.model, cfg.dt, mpath, source)))
         cons = a.constraints or cfg.constraints
         cpath = f"{p}.constraints" if a.constraints is not None else "constraints"
         X = as_box(cons.x, model.d, f"{cpath}.x", source)
         U = as_box(cons.u, model.m, f"{cpath}.u", source)
         fpath = f"{p}.features" if a.features is not None else "features"
         fcfg = a.features or cfg.features
-        feats = _build_features(fcfg, model.d, X, fpath, source)
+        if a.features is None and a.constraints is None and a.model is None:
+            feats = once("features", lambda: _build_features(fcfg, model.d, X, fpath, source))
+        else:
+            feats = _build_features(fcfg, model.d, X, fpath, source)
         eq = a.equilibrium or cfg.equilibrium
         epath = f"{p}.equilibrium" if a.equilibrium is not None else "equilibrium"
         x_e = as_vector(eq.x, model.d, f"{epath}.x", source)
@@ -337,7 +358,8 @@ def resolve(cfg: ScenarioCfg, source: str, links: Any = None) -> Experiment:
     runtime = RuntimePolicy(rt.deadline, rt.fallback, rt.plan_buffer, rt.observation_policy, rt.coordinator_timeout,
                             rt.lease, rt.run_timeout, rt.join_timeout, rt.rejoin_timeout,
                             RestartPolicy(rt.restart.max_restarts, rt.restart.backoff, rt.restart.backoff_max),
-                            rt.plan_feedback)
+                            rt.plan_feedback,
+                            None if rt.agents_per_process == "auto" else int(rt.agents_per_process))
     v = cfg.verdict
     verdict = VerdictPolicy(v.state_tolerance, v.divergence_margin, v.mpc_failure_rate, v.deadline_miss_rate,
                             v.degrade_on_lost)

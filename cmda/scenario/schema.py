@@ -14,7 +14,7 @@ from __future__ import annotations
 import re
 from typing import Annotated, Any, Literal, Union
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, field_validator, model_validator
 
 from cmda import models as M
 
@@ -23,7 +23,8 @@ MAX_INPUT_DIM = 16
 MAX_FEATURES = 256
 MAX_MPC_HORIZON = 500
 MAX_GOVERNOR_HORIZON = 5000
-MAX_AGENTS = 1000
+MAX_AGENTS = 1000            # agents listed one by one
+MAX_GENERATED_AGENTS = 10_000  # agents of a generator (``agents: {count: M, ...}``, cmda.scenario.generate)
 MAX_STEPS = 100_000_000
 MAX_TEXT = 10_000
 # Physical ranges (docs/reliability.md, "Scenario files"). A sampling period is a period some node keeps
@@ -230,6 +231,50 @@ class AgentCfg(_Strict):
         return v
 
 
+class GeneratedX0Cfg(_Strict):
+    """Initial states drawn uniformly in the box ``centre(X) +- within * halfwidth(X)`` (inside ``X``)."""
+
+    within: float = Field(0.5, gt=0, le=1.0, description="fraction of X's half-widths about its centre")
+
+
+class GeneratedWCfg(_Strict):
+    """Weights ``W_i = s_i * Wbar * (1 + spread * n_i)``: ``s_i`` uniform in ``scale``, ``n_i`` standard
+    normal entries clipped to +-3 (as stated: the scenario's ``disturbance_scale`` applies after)."""
+
+    base: MatrixLike = Field(description="Wbar (m x q)")
+    scale: Annotated[list[float], Field(min_length=2, max_length=2)] = Field(
+        default_factory=lambda: [1.0, 1.0], description="[lo, hi] of the uniform factor s_i")
+    spread: float = Field(0.0, ge=0, le=10.0, description="relative standard deviation of each entry")
+    w_bound_margin: float = Field(1.01, ge=1.0, le=100.0,
+                                  description="w_bound_i = margin * ||W_i||_F (what the coordinator is told)")
+
+    @field_validator("scale")
+    @classmethod
+    def _scale(cls, v: list[float]) -> list[float]:
+        if not 0 <= v[0] <= v[1]:
+            raise ValueError(f"expected 0 <= lo <= hi, got {v}")
+        return v
+
+
+class AgentsGenerateCfg(_Strict):
+    """``M`` agents drawn once, seeded, when the scenario is resolved (cmda.scenario.generate): ids
+    ``<id_prefix>1 .. <id_prefix>M``, each agent's draws from its own stream ``(seed, index)``, so a
+    process that resolves only some of them gets the same numbers for those."""
+
+    count: int = Field(ge=1, le=MAX_GENERATED_AGENTS, description="M, the number of agents")
+    id_prefix: str = Field("a", pattern=r"^[A-Za-z_][A-Za-z0-9_]{0,40}$")
+    seed: int = Field(0, ge=0, le=2**63 - 1, description="the draws' seed (not the run's --seed: links)")
+    x0: GeneratedX0Cfg = GeneratedX0Cfg()
+    W: GeneratedWCfg
+
+
+AGENT_LIST, AGENT_GENERATOR = "agent-list", "agent-generator"  # tags of the two forms (not keys of the file)
+
+
+def _agents_kind(v: Any) -> str:
+    return AGENT_GENERATOR if isinstance(v, (dict, AgentsGenerateCfg)) else AGENT_LIST
+
+
 class RestartCfg(_Strict):
     """How ``cmda run`` restarts a node that crashed (docs/reliability.md)."""
 
@@ -261,6 +306,9 @@ class RuntimeCfg(_Strict):
     rejoin_timeout: float = Field(60.0, gt=0, le=86_400.0, description="seconds the coordinator waits for a lost "
                                   "agent to come back before it gives it up (>= lease)")
     restart: RestartCfg = RestartCfg()
+    agents_per_process: Annotated[int, Field(ge=1, le=MAX_GENERATED_AGENTS)] | Literal["auto"] = Field(
+        "auto", description="cmda run over Zenoh: agents hosted per agent process (one Zenoh session each); "
+                            "auto: one per process up to 16 agents, else 4 processes (cmda.harness.packing)")
 
     @model_validator(mode="after")
     def _consistent(self) -> "RuntimeCfg":
@@ -296,7 +344,11 @@ class ScenarioCfg(_Strict):
     tightening: TighteningCfg
     mpc: MpcCfg
     adaptation: AdaptationCfg
-    agents: list[AgentCfg] = Field(min_length=1, max_length=MAX_AGENTS)
+    agents: Annotated[Union[Annotated[Annotated[list[AgentCfg], Field(min_length=1, max_length=MAX_AGENTS)],
+                                      Tag(AGENT_LIST)],
+                            Annotated[AgentsGenerateCfg, Tag(AGENT_GENERATOR)]],
+                      Discriminator(_agents_kind)] = Field(
+        description="a list of agents, or a generator of M agents (a mapping with count)")
     runtime: RuntimeCfg = Field(default_factory=RuntimeCfg)
     verdict: VerdictCfg = Field(default_factory=VerdictCfg)
     links: Any = None  # validated by netem.config.LinksConfig below

@@ -4,7 +4,10 @@ The directory :func:`write_run_certs` makes (mode 0700; the layout :mod:`cmda.tr
 
     ca.pem                       the CA certificate (public: every node needs it)
     coordinator.pem / .key       the coordinator (the Zenoh router): server and client authentication
-    agent-<id>.pem / .key        one per agent
+    agent-<id>.pem / .key        one per agent that runs in a process of its own
+    host-<name>.pem / .key       one per agent host (one process, one session, many agents): the agents it
+                                 speaks for are in the certificate (HOSTED_AGENTS, signed by the CA), and the
+                                 coordinator's access-control list gives it exactly their keys
     observer-<name>.pem / .key   one per observer (the dashboard, the launcher's progress watcher, ...)
     ca.key                       only with ``keep_ca_key``: by default the CA's private key is never
                                  written, so nobody can add a certificate to the run afterwards
@@ -24,24 +27,30 @@ from __future__ import annotations
 import datetime as dt
 import ipaddress
 import os
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
 
 from cryptography import x509
 from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
-from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID, ObjectIdentifier
 
+from cmda.scenario.ids import compact, expand
 from cmda.transport.security import (
     COORDINATOR,
     NodeFiles,
     RunCerts,
     agent_identity,
     check_id,
+    host_identity,
     node_files,
     observer_identity,
 )
+
+# a private extension of host certificates: the agents the host speaks for, as a selection (a1-a250,a7) in a
+# DER UTF8String; non-critical, so TLS stacks that do not know it ignore it (2.25: a UUID-derived arc)
+HOSTED_AGENTS = ObjectIdentifier("2.25.329800735698586629295641978511506172918")
 
 DEFAULT_HOSTS: tuple[str, ...] = ("localhost", "127.0.0.1")
 DEFAULT_DAYS = 30.0
@@ -83,14 +92,57 @@ def make_ca(cn: str = "cmda-run-ca", *, days: float = DEFAULT_DAYS,
     return cert, key
 
 
+def _utf8(text: str) -> bytes:
+    """DER of an ASN.1 UTF8String."""
+    b = text.encode()
+    n = len(b)
+    length = bytes([n]) if n < 0x80 else bytes([0x80 | ((n.bit_length() + 7) // 8)]) + n.to_bytes(
+        (n.bit_length() + 7) // 8, "big")
+    return b"\x0c" + length + b
+
+
+def _from_utf8(der: bytes) -> str:
+    if not der or der[0] != 0x0C:
+        raise ValueError("expected a DER UTF8String")
+    n, i = der[1], 2
+    if n & 0x80:
+        k = n & 0x7F
+        n, i = int.from_bytes(der[2:2 + k], "big"), 2 + k
+    return der[i:i + n].decode()
+
+
+def host_agents(cert_path: str | os.PathLike[str]) -> tuple[str, ...]:
+    """The agents a host certificate speaks for (its HOSTED_AGENTS extension); () when it has none."""
+    c = x509.load_pem_x509_certificate(Path(cert_path).read_bytes())
+    try:
+        ext = c.extensions.get_extension_for_oid(HOSTED_AGENTS)
+    except x509.ExtensionNotFound:
+        return ()
+    return tuple(expand(_from_utf8(ext.value.value)))
+
+
+def with_host_agents(rc: RunCerts) -> RunCerts:
+    """``rc`` with the agents of each host certificate read from it (:attr:`RunCerts.host_agents`)."""
+    return replace(rc, host_agents={h: host_agents(f.cert) for h, f in rc.hosts.items()})
+
+
 def make_leaf(identity: str, ca_cert: x509.Certificate, ca_key: ec.EllipticCurvePrivateKey, *,
               hosts: Sequence[str] = DEFAULT_HOSTS, days: float = DEFAULT_DAYS,
-              now: dt.datetime | None = None) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey]:
-    """A v3 leaf with CN ``identity``, valid from 5 minutes ago (clock skew) for ``days`` (at most the CA's)."""
+              now: dt.datetime | None = None,
+              agents: Sequence[str] | None = None) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey]:
+    """A v3 leaf with CN ``identity``, valid from 5 minutes ago (clock skew) for ``days`` (at most the CA's);
+    ``agents``: a host's, written into its HOSTED_AGENTS extension."""
     check_id(identity, "identity")
     now = now or dt.datetime.now(dt.timezone.utc)
     key = ec.generate_private_key(ec.SECP256R1())
-    cert = (x509.CertificateBuilder()
+    builder = x509.CertificateBuilder()
+    if agents is not None:
+        if expand(compact(list(agents))) != list(agents):
+            raise ValueError(f"host {identity}: expected agent ids that read back from a selection, got "
+                             f"{list(agents)[:8]} (an id that looks like a range, e.g. a1-a2)")
+        builder = builder.add_extension(x509.UnrecognizedExtension(HOSTED_AGENTS, _utf8(compact(list(agents)))),
+                                        critical=False)
+    cert = (builder
             .subject_name(_name(identity)).issuer_name(ca_cert.subject)
             .public_key(key.public_key()).serial_number(x509.random_serial_number())
             .not_valid_before(now - dt.timedelta(minutes=5))
@@ -126,9 +178,10 @@ def _pem_key(k: ec.EllipticCurvePrivateKey) -> bytes:
 
 def write_node(dir: Path, identity: str, ca_cert: x509.Certificate, ca_key: ec.EllipticCurvePrivateKey, *,
                hosts: Sequence[str] = DEFAULT_HOSTS, days: float = DEFAULT_DAYS,
-               keys: dict[str, bytes] | None = None) -> NodeFiles:
-    """The node's certificate in ``dir``; its private key too, or only into ``keys`` (identity -> PEM) when given."""
-    cert, key = make_leaf(identity, ca_cert, ca_key, hosts=hosts, days=days)
+               keys: dict[str, bytes] | None = None, agents: Sequence[str] | None = None) -> NodeFiles:
+    """The node's certificate in ``dir``; its private key too, or only into ``keys`` (identity -> PEM) when given;
+    ``agents``: a host's (:func:`make_leaf`)."""
+    cert, key = make_leaf(identity, ca_cert, ca_key, hosts=hosts, days=days, agents=agents)
     nf = node_files(dir, identity)
     if keys is None:
         _write(nf.key, _pem_key(key), 0o600)
@@ -141,7 +194,8 @@ def write_node(dir: Path, identity: str, ca_cert: x509.Certificate, ca_key: ec.E
 
 def write_run_certs(dir: str | os.PathLike[str], agents: Iterable[str], observers: Iterable[str] = ("dashboard",), *,
                     hosts: Sequence[str] = (), days: float = DEFAULT_DAYS, keep_ca_key: bool = False,
-                    keys: dict[str, bytes] | None = None) -> RunCerts:
+                    keys: dict[str, bytes] | None = None,
+                    agent_hosts: Mapping[str, Sequence[str]] | None = None) -> RunCerts:
     """Make ``dir`` (mode 0700) with a fresh CA and one certificate per node; existing files are replaced.
 
     ``keys`` (a dict): the private keys are put there (identity -> PEM) and never written (``cmda run``
@@ -149,6 +203,9 @@ def write_run_certs(dir: str | os.PathLike[str], agents: Iterable[str], observer
 
     ``hosts`` (DNS names or IP addresses) go into every leaf's subjectAltName next to ``localhost`` and
     ``127.0.0.1``: the address agents dial (the coordinator's) must be there; every leaf gets them.
+
+    ``agent_hosts`` (host name -> agent ids): one ``host-<name>`` certificate per host naming its agents;
+    those agents get no certificate of their own (one identity per agent).
     """
     d = Path(dir)
     agent_ids = [check_id(a, "agent id") for a in agents]
@@ -168,8 +225,17 @@ def write_run_certs(dir: str | os.PathLike[str], agents: Iterable[str], observer
     def node(identity: str) -> NodeFiles:
         return write_node(d, identity, ca_cert, ca_key, hosts=all_hosts, days=days, keys=keys)
 
-    return RunCerts(d, d / "ca.pem", node(COORDINATOR), {a: node(agent_identity(a)) for a in agent_ids},
-                    {o: node(observer_identity(o)) for o in names})
+    groups = {check_id(h, "host name"): list(ids) for h, ids in (agent_hosts or {}).items()}
+    hosted = [a for ids in groups.values() for a in ids]
+    if len(set(hosted)) != len(hosted) or not set(hosted) <= set(agent_ids):
+        raise ValueError(f"agent hosts: expected each agent of {len(agent_ids)} in at most one host, got "
+                         f"{ {h: compact(ids) for h, ids in groups.items()} }")
+    own = [a for a in agent_ids if a not in set(hosted)]
+    host_files = {h: write_node(d, host_identity(h), ca_cert, ca_key, hosts=all_hosts, days=days, keys=keys,
+                                agents=ids) for h, ids in groups.items()}
+    return RunCerts(d, d / "ca.pem", node(COORDINATOR), {a: node(agent_identity(a)) for a in own},
+                    {o: node(observer_identity(o)) for o in names}, host_files,
+                    {h: tuple(ids) for h, ids in groups.items()})
 
 
 def cert_identity(cert_path: str | os.PathLike[str]) -> str:

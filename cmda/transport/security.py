@@ -39,6 +39,7 @@ from typing import Any
 ROOT = "cmda"
 COORDINATOR = "coordinator"          # the coordinator's identity (certificate CN)
 AGENT_PREFIX = "agent-"
+HOST_PREFIX = "host-"                # a process hosting many agents on one session (cmda agent --id a1-a500)
 OBSERVER_PREFIX = "observer-"
 DEFAULT_LEASE_MS = 2000
 MAX_MESSAGE_BYTES = 1 << 20          # largest Zenoh message any secured node accepts (Zenoh's default: 1 GiB)
@@ -59,6 +60,12 @@ def agent_identity(agent_id: str) -> str:
     if agent_id == COORDINATOR:
         raise ValueError("agent id: 'coordinator' is the coordinator's")
     return AGENT_PREFIX + check_id(agent_id, "agent id")
+
+
+def host_identity(name: str) -> str:
+    """The certificate CN of agent host ``name`` (``h1`` -> ``host-h1``): one session speaking for the agents
+    its certificate names (:func:`cmda.transport.certs.host_agents`)."""
+    return HOST_PREFIX + check_id(name, "host name")
 
 
 def observer_identity(name: str) -> str:
@@ -86,6 +93,16 @@ class RunCerts:
     coordinator: NodeFiles
     agents: Mapping[str, NodeFiles]      # agent id -> files
     observers: Mapping[str, NodeFiles]   # observer name -> files
+    hosts: Mapping[str, NodeFiles] = field(default_factory=dict)            # host name -> files
+    host_agents: Mapping[str, tuple[str, ...]] = field(default_factory=dict)  # host name -> the agents it hosts
+    # (read from each host certificate by cmda.transport.certs.host_agents: signed by the run's CA)
+
+
+def host_of(rc: RunCerts, agents: Sequence[str]) -> str | None:
+    """The one host of ``rc`` whose certificate covers every agent of ``agents`` (None: none does)."""
+    want = set(agents)
+    found = [h for h, ids in rc.host_agents.items() if want <= set(ids)]
+    return found[0] if len(found) == 1 else None
 
 
 def node_files(dir: Path, identity: str) -> NodeFiles:
@@ -102,7 +119,8 @@ def load_run_certs(dir: str | os.PathLike[str]) -> RunCerts:
     agents = {p.stem[len(AGENT_PREFIX):]: node_files(d, p.stem) for p in sorted(d.glob(f"{AGENT_PREFIX}*.pem"))}
     observers = {p.stem[len(OBSERVER_PREFIX):]: node_files(d, p.stem)
                  for p in sorted(d.glob(f"{OBSERVER_PREFIX}*.pem"))}
-    return RunCerts(d, ca, node_files(d, COORDINATOR), agents, observers)
+    hosts = {p.stem[len(HOST_PREFIX):]: node_files(d, p.stem) for p in sorted(d.glob(f"{HOST_PREFIX}*.pem"))}
+    return RunCerts(d, ca, node_files(d, COORDINATOR), agents, observers, hosts)
 
 
 def _key_settings(node: NodeFiles, role: str) -> dict[str, Any]:
@@ -151,23 +169,45 @@ class Identities:
     """Identity (CN) and session id of every node a router admits."""
 
     coordinator: tuple[str, str]                                  # (cn, zid)
-    agents: Mapping[str, tuple[str, str]]                         # agent id -> (cn, zid)
+    agents: Mapping[str, tuple[str, str]]                         # agent id -> (cn, zid): its own session
     observers: Mapping[str, tuple[str, str]] = field(default_factory=dict)
+    hosts: Mapping[str, tuple[str, str, tuple[str, ...]]] = field(default_factory=dict)  # name -> (cn, zid, agents)
 
     def expected(self) -> dict[str, str]:
         """CN -> zid of every identity (for :class:`Sessions`)."""
-        return dict((self.coordinator, *self.agents.values(), *self.observers.values()))
+        return dict((self.coordinator, *self.agents.values(), *self.observers.values(),
+                     *((cn, zid) for cn, zid, _ in self.hosts.values())))
 
 
 def identities_from_certs(rc: RunCerts, agents: Iterable[str]) -> Identities:
-    """The identities of ``agents`` (each must have a certificate in ``rc``) and of every observer in ``rc``."""
-    missing = [a for a in agents if a not in rc.agents]
+    """The identities of ``agents`` and of every observer in ``rc``: each agent is spoken for by exactly one
+    session, its own (``agent-<id>.pem``) or the host whose certificate names it (``host-<name>.pem``); an
+    agent covered by none, or by two, is refused. Hosts that cover none of ``agents`` are left out."""
+    agents = list(agents)
+    owner: dict[str, str] = {}
+    for h in sorted(rc.host_agents):
+        for a in rc.host_agents[h]:
+            if a in owner:
+                raise ValueError(f"--tls {rc.dir}: expected each agent in one host certificate, got {a!r} in "
+                                 f"host-{owner[a]} and host-{h}")
+            owner[a] = h
+    twice = [a for a in agents if a in owner and a in rc.agents]
+    if twice:
+        raise ValueError(f"--tls {rc.dir}: expected one identity per agent, got {twice[0]!r} with a certificate of "
+                         f"its own and in host-{owner[twice[0]]}'s (remove one)")
+    missing = [a for a in agents if a not in rc.agents and a not in owner]
     if missing:
-        raise FileNotFoundError(f"--tls {rc.dir}: expected a certificate for every agent, got none for {missing} "
-                                f"(make them with `cmda certs {rc.dir} --agents ...`)")
+        raise FileNotFoundError(f"--tls {rc.dir}: expected a certificate for every agent (its own or a host's), got "
+                                f"none for {missing[:8]} (make them with `cmda certs {rc.dir} --agents ...`)")
+    mine = set(agents)
+    hosts = {}
+    for h, ids in sorted(rc.host_agents.items()):
+        served = tuple(a for a in ids if a in mine)
+        if served and h in rc.hosts:
+            hosts[h] = (host_identity(h), zid_for_cert(rc.hosts[h].cert), served)
     return Identities((COORDINATOR, zid_for_cert(rc.coordinator.cert)),
-                      {a: (agent_identity(a), zid_for_cert(rc.agents[a].cert)) for a in agents},
-                      {o: (observer_identity(o), zid_for_cert(f.cert)) for o, f in rc.observers.items()})
+                      {a: (agent_identity(a), zid_for_cert(rc.agents[a].cert)) for a in agents if a not in owner},
+                      {o: (observer_identity(o), zid_for_cert(f.cert)) for o, f in rc.observers.items()}, hosts)
 
 
 def _k(run: str, *chunks: str) -> str:
@@ -203,19 +243,27 @@ def build_acl(run: str, ids: Identities) -> dict[str, Any]:
         policies.append({"id": f"p_{name}", "rules": ids_, "subjects": [sid]})
 
     coordinator_token = _k(run, "alive", COORDINATOR, "*")
-    for a in sorted(ids.agents):
-        cn, zid = ids.agents[a]
-        grant(f"agent_{a}", cn, zid, [
-            ("put", ["put"], "ingress", [_k(run, "obs", a), _k(run, "tel", "agent", a), _k(run, "tel", "agent_info", a),
-                                         _k(run, "tel", "event", a), _k(run, "tel", "link", f"{a}-up"),
-                                         _k(run, "tel", "status", a)]),
-            ("sub", ["declare_subscriber"], "ingress", [_k(run, "cmd", a)]),
-            ("rx", ["put"], "egress", [_k(run, "cmd", a)]),
-            ("token", ["liveliness_token"], "ingress", [_k(run, "alive", "agent", a)]),
+
+    def speaks_for(agents: Sequence[str]) -> list[tuple[str, Sequence[str], str, Sequence[str]]]:
+        """The rules of a session that speaks for ``agents`` (one: an agent's own; many: a host's)."""
+        return [
+            ("put", ["put"], "ingress", [k for a in agents for k in (
+                _k(run, "obs", a), _k(run, "tel", "agent", a), _k(run, "tel", "agent_info", a),
+                _k(run, "tel", "event", a), _k(run, "tel", "link", f"{a}-up"), _k(run, "tel", "status", a))]),
+            ("sub", ["declare_subscriber"], "ingress", [_k(run, "cmd", a) for a in agents]),
+            ("rx", ["put"], "egress", [_k(run, "cmd", a) for a in agents]),
+            ("token", ["liveliness_token"], "ingress", [_k(run, "alive", "agent", a) for a in agents]),
             ("watch", ["declare_liveliness_subscriber", "liveliness_query"], "ingress", [coordinator_token]),
             ("watch_rx", ["liveliness_token"], "egress", [coordinator_token]),
             ("decl_rx", ["declare_subscriber"], "egress", [_k(run, "**")]),
-        ])
+        ]
+
+    for a in sorted(ids.agents):
+        cn, zid = ids.agents[a]
+        grant(f"agent_{a}", cn, zid, speaks_for([a]))
+    for h in sorted(ids.hosts):
+        cn, zid, hosted = ids.hosts[h]
+        grant(f"host_{h}", cn, zid, speaks_for(hosted))
     for o in sorted(ids.observers):
         cn, zid = ids.observers[o]
         grant(f"observer_{o}", cn, zid, [
