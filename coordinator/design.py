@@ -105,6 +105,9 @@ def feature_bound(features: Features, X: Box, t_max: float) -> float:
     ts = np.linspace(0.0, max(t_max, 2 * np.pi), 200) if features.time_dependent else np.array([0.0])
     best = 0.0
     for t in ts:
+        if features.batched:  # one vectorized call per time (issue #22: M agents' designs, cmda check)
+            best = max(best, float(np.max(np.linalg.norm(features.batch(pts, np.full(len(pts), t)), axis=1))))
+            continue
         for x in pts:
             best = max(best, float(np.linalg.norm(features(x, float(t)))))
     return best
