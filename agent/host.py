@@ -37,6 +37,7 @@ from cmda.scenario.experiment import Experiment
 from cmda.transport.base import Transport
 
 WAKE_S = 0.1  # the longest the host sleeps without looking at its stop event
+META_PER_AGENT_S = 0.02  # a hosted record's counters are rewritten every (agents x this) s, at least every 1 s
 
 
 class _Inbox(queue.Queue):
@@ -65,6 +66,9 @@ class AgentHost:
                              uplink=(uplinks or {}).get(aid), state_file=(state_files or {}).get(aid),
                              monotonic=monotonic, record_dir=record_dir, inbox=_Inbox(self._wake, i))
             node.batched = True
+            # the counters beside each record are rewritten every n x 20 ms rather than every second: one
+            # small file per agent per second is, at 250 agents, most of a host's time (benchmarks/swarm.py)
+            node.meta_period = max(node.meta_period, META_PER_AGENT_S * len(agent_ids))
             self.nodes.append(node)
         self.timeout = exp.runtime.coordinator_timeout
         self.batches = 0        # vectorized calls of agent.core.step_batch

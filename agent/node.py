@@ -39,7 +39,7 @@ from agent.contact import Contact
 from agent.core import AgentParams
 from agent.engine import AgentEngine
 from agent.hosting import Hosted
-from agent.records import Records
+from agent.records import META_PERIOD_S, Records
 from cmda.models import ancillary_gain
 from cmda.node.base import NodeBase
 from cmda.node.clock import Clock, LinkSender, LockstepClock
@@ -79,6 +79,7 @@ class AgentNode(Contact, Records, Hosted, NodeBase):
         # record_dir: stream every step to <dir>/agent-<id>.<k>.rec (readable after a SIGKILL); else in memory
         self.recorder = StreamWriter(f"agent-{agent_id}", record_dir)
         self._meta_at = -np.inf
+        self.meta_period = META_PERIOD_S  # seconds between rewrites of the record's counters (a host: longer)
         self.done = False
         self.final_acked = False  # the coordinator has taken the final observation (FinalAck)
         self.coordinator_lost = False

@@ -14,7 +14,7 @@ import numpy as np
 
 from agent.engine import agent_arrays
 
-META_PERIOD_S = 1.0    # a streamed record's counters are rewritten this often
+META_PERIOD_S = 1.0    # a streamed record's counters are rewritten this often (a host of n agents: n x 20 ms)
 
 
 class Records:
@@ -51,7 +51,7 @@ class Records:
             self.recorder.append(row)
         if self.recorder.directory is not None:
             self.recorder.flush()
-            if self._monotonic() - self._meta_at >= META_PERIOD_S:
+            if self._monotonic() - self._meta_at >= self.meta_period:
                 self.recorder.write_meta(self.counters())
                 self._meta_at = self._monotonic()
 

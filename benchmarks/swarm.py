@@ -108,6 +108,7 @@ def main() -> None:
             row = one(M, args.steps, per, Path(tmp))
             rows.append(row)
             print(f"  {row}", flush=True)
+            write_result(args.out, "swarm", {"rows": rows, "partial": True})  # kept if a later M is stopped
     load = Path("/proc/loadavg").read_text().split()[:3] if Path("/proc/loadavg").exists() else None
     cpu = resource.getrusage(resource.RUSAGE_CHILDREN)
     out = {"rows": rows, "loadavg_after": load, "children_cpu_s": round(cpu.ru_utime + cpu.ru_stime, 1),
