@@ -173,11 +173,15 @@ def open_zenoh(name: str, args: argparse.Namespace, *, listen_default: list[str]
 
 def load_certs(args: argparse.Namespace) -> Any:
     """The certificate directory of ``--tls DIR`` (one line for the user if it is not one)."""
-    from cmda.transport.certs import with_host_agents
     from cmda.transport.security import load_run_certs
 
     try:
-        return with_host_agents(load_run_certs(args.tls))  # the agents of each host certificate, read from it
+        rc = load_run_certs(args.tls)
+        if not rc.hosts:  # no agent host: nothing to read (and no cryptography to import at a node's start)
+            return rc
+        from cmda.transport.certs import with_host_agents
+
+        return with_host_agents(rc)  # the agents of each host certificate, read from it
     except (OSError, ValueError) as exc:
         raise CliError(str(exc)) from None
 
