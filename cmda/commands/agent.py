@@ -149,7 +149,8 @@ def _open(args: argparse.Namespace, ids: list[str], lease_s: float):
     def pick(rc):
         if args.host is None and len(ids) == 1 and ids[0] in rc.agents:
             return rc.agents[ids[0]], security.agent_identity(ids[0])
-        host = args.host or security.host_of(rc, ids)
+        covering = [h for h, hosted in rc.host_agents.items() if set(ids) <= set(hosted)]
+        host = args.host or (covering[0] if len(covering) == 1 else None)
         if host is None:
             raise CliError(f"--tls {rc.dir}: expected a certificate for agent {ids[0]} "
                            f"({security.agent_identity(ids[0])}.pem) or a host certificate covering "

@@ -8,9 +8,9 @@ agents and observers are TLS clients (docs/security.md). Pure: no zenoh, no cryp
   certificate and session id is refused by Zenoh while the first is connected, and with another
   session id it matches no subject and can neither send nor receive anything (default deny).
   Zenoh has no call to close a remote session, so *refuse* is the policy (not *replace*).
-* **The ACL** (:func:`build_acl`, default deny) lets each agent put only its own ``obs/<id>`` (observations
-  and its status), ``tel/*/<id>`` keys and declare only its own token, receive only ``cmd/<id>`` and the coordinator's
-  tokens; observers only subscribe (``tel/**``, tokens) and declare an ``alive/dashboard/*`` token.
+* **The ACL** (:func:`build_acl`, default deny) lets each agent put only its own ``obs/<id>``, ``tel/*/<id>``
+  keys and token, receive only ``cmd/<id>`` and the coordinator's tokens; a host (``host-<name>``) the same
+  for exactly the agents its certificate names; observers only subscribe and declare ``alive/dashboard/*``.
   The coordinator's own session is the router: what it publishes (``cmd/*``, ``tel/design/*``, its
   token) is never ACL-checked on the way in, only filtered on the way out to each remote, and no
   remote identity may publish those keys.
@@ -20,9 +20,8 @@ agents and observers are TLS clients (docs/security.md). Pure: no zenoh, no cryp
   multicast and gossip scouting off, shared memory off (with it on, a same-host sender's large payload
   bypasses ``max_message_size``), a 1 MiB message bound and per-key payload bounds from the scenario.
 
-:func:`on_link` classifies the sessions the router sees (``bound``, ``impostor``: a known certificate
-from another session id, ``unknown``) for the coordinator's log. Certificates are made by
-:mod:`cmda.transport.certs`; this module only knows their file layout.
+:func:`on_link` classifies the sessions the router sees (``bound``, ``impostor``, ``unknown``) for the
+coordinator's log. Certificates are made by :mod:`cmda.transport.certs`; this module knows their layout.
 """
 
 from __future__ import annotations
@@ -39,7 +38,7 @@ from typing import Any
 ROOT = "cmda"
 COORDINATOR = "coordinator"          # the coordinator's identity (certificate CN)
 AGENT_PREFIX = "agent-"
-HOST_PREFIX = "host-"                # a process hosting many agents on one session (cmda agent --id a1-a500)
+HOST_PREFIX = "host-"                # one session speaking for many agents (cmda agent --id a1-a500)
 OBSERVER_PREFIX = "observer-"
 DEFAULT_LEASE_MS = 2000
 MAX_MESSAGE_BYTES = 1 << 20          # largest Zenoh message any secured node accepts (Zenoh's default: 1 GiB)
@@ -96,13 +95,6 @@ class RunCerts:
     hosts: Mapping[str, NodeFiles] = field(default_factory=dict)            # host name -> files
     host_agents: Mapping[str, tuple[str, ...]] = field(default_factory=dict)  # host name -> the agents it hosts
     # (read from each host certificate by cmda.transport.certs.host_agents: signed by the run's CA)
-
-
-def host_of(rc: RunCerts, agents: Sequence[str]) -> str | None:
-    """The one host of ``rc`` whose certificate covers every agent of ``agents`` (None: none does)."""
-    want = set(agents)
-    found = [h for h, ids in rc.host_agents.items() if want <= set(ids)]
-    return found[0] if len(found) == 1 else None
 
 
 def node_files(dir: Path, identity: str) -> NodeFiles:
@@ -191,20 +183,16 @@ def identities_from_certs(rc: RunCerts, agents: Iterable[str]) -> Identities:
                 raise ValueError(f"--tls {rc.dir}: expected each agent in one host certificate, got {a!r} in "
                                  f"host-{owner[a]} and host-{h}")
             owner[a] = h
-    twice = [a for a in agents if a in owner and a in rc.agents]
-    if twice:
-        raise ValueError(f"--tls {rc.dir}: expected one identity per agent, got {twice[0]!r} with a certificate of "
-                         f"its own and in host-{owner[twice[0]]}'s (remove one)")
+    for a in (a for a in agents if a in owner and a in rc.agents):
+        raise ValueError(f"--tls {rc.dir}: expected one identity per agent, got {a!r} with a certificate of its "
+                         f"own and in host-{owner[a]}'s (remove one)")
     missing = [a for a in agents if a not in rc.agents and a not in owner]
     if missing:
         raise FileNotFoundError(f"--tls {rc.dir}: expected a certificate for every agent (its own or a host's), got "
                                 f"none for {missing[:8]} (make them with `cmda certs {rc.dir} --agents ...`)")
     mine = set(agents)
-    hosts = {}
-    for h, ids in sorted(rc.host_agents.items()):
-        served = tuple(a for a in ids if a in mine)
-        if served and h in rc.hosts:
-            hosts[h] = (host_identity(h), zid_for_cert(rc.hosts[h].cert), served)
+    served = {h: tuple(a for a in ids if a in mine) for h, ids in sorted(rc.host_agents.items()) if h in rc.hosts}
+    hosts = {h: (host_identity(h), zid_for_cert(rc.hosts[h].cert), ids) for h, ids in served.items() if ids}
     return Identities((COORDINATOR, zid_for_cert(rc.coordinator.cert)),
                       {a: (agent_identity(a), zid_for_cert(rc.agents[a].cert)) for a in agents if a not in owner},
                       {o: (observer_identity(o), zid_for_cert(f.cert)) for o, f in rc.observers.items()}, hosts)
@@ -244,8 +232,7 @@ def build_acl(run: str, ids: Identities) -> dict[str, Any]:
 
     coordinator_token = _k(run, "alive", COORDINATOR, "*")
 
-    def speaks_for(agents: Sequence[str]) -> list[tuple[str, Sequence[str], str, Sequence[str]]]:
-        """The rules of a session that speaks for ``agents`` (one: an agent's own; many: a host's)."""
+    def speaks_for(agents: Sequence[str]) -> list[tuple[str, Sequence[str], str, Sequence[str]]]:  # 1: an agent
         return [
             ("put", ["put"], "ingress", [k for a in agents for k in (
                 _k(run, "obs", a), _k(run, "tel", "agent", a), _k(run, "tel", "agent_info", a),

@@ -16,7 +16,6 @@ def test_a_host_certificate_names_its_agents_and_they_get_no_identity_of_their_o
     assert host_agents(rc.hosts["h1"].cert) == tuple(ids[:5]) and host_agents(rc.agents["a7"].cert) == ()
     loaded = with_host_agents(security.load_run_certs(tmp_path))
     assert loaded.host_agents == {"h1": tuple(ids[:5]), "h2": ("a6",)}
-    assert security.host_of(loaded, ["a2", "a4"]) == "h1" and security.host_of(loaded, ["a5", "a6"]) is None
     who = security.identities_from_certs(loaded, ids)
     assert sorted(who.agents) == ["a7"] and who.hosts["h1"][0] == "host-h1" and who.hosts["h1"][2] == tuple(ids[:5])
     assert who.expected()["host-h1"] == security.zid_for_cert(rc.hosts["h1"].cert)
