@@ -118,7 +118,9 @@ class Membership:
         self.recorder.put_static(f"{aid}/gov_u", ref.u)
         self.recorder.put_static(f"{aid}/gov_offset", np.asarray(joined.offset, dtype=np.int64))
         info = DesignInfo(self.header(step), aid, d.X_r.lo, d.X_r.hi, d.U_r.lo, d.U_r.hi, ref.x, ref.u)
-        self.tr.publish(keys.telemetry(self.run_id, "design", aid), codec.encode(info))
+        k = keys.telemetry(self.run_id, "design", aid)
+        if self.tr.has_subscribers(k):
+            self.tr.publish(k, codec.encode(info))
         s.rebuilt = j_step < step
         how = (f"rebuilt from its report (join at step {j_step})" if s.rebuilt else
                f"joined at step {step}" + (" mid-run, without a status: the reference starts here" if step else ""))
@@ -127,14 +129,29 @@ class Membership:
         self._send_law(aid, s)
         return joined
 
-    def prepare(self) -> None:
+    def prepare(self, budget_s: float | None = None) -> None:
         """Every agent's governor from the scenario's ``x0`` and its MPC, before serving
-        (:meth:`AgentController.prepare`); a failing one is left to the join, which reports it."""
-        for s in self.served.values():
-            try:
-                s.ctrl.prepare()
-            except Exception:  # noqa: BLE001, S110 - the join solves again and reports the failure as an event
-                pass
+        (:meth:`AgentController.prepare`); a failing one is left to the join, which reports it. ``budget_s``: stop
+        after that long; the others are prepared while the node is idle (:meth:`prepare_next`) or at their join,
+        so that a large fleet's first commands do not wait for every agent's governor (issue #22)."""
+        t_end = None if budget_s is None else time.perf_counter() + budget_s
+        while self._unprepared and (t_end is None or time.perf_counter() < t_end):
+            self.prepare_next()
+
+    def prepare_next(self) -> bool:
+        """Prepare the next agent not yet prepared nor joined (governor, MPC, fallback law); False when there is
+        none."""
+        while self._unprepared:
+            aid = self._unprepared.pop()
+            s = self.served[aid]
+            if s.joined is None and s.failed is None:
+                try:
+                    s.ctrl.prepare()
+                    self._law(aid)  # its fallback law (and certificate), sent at the join
+                except Exception:  # noqa: BLE001, S110 - the join solves again and reports the failure as an event
+                    pass
+                return True
+        return False
 
     def _count_solve(self, aid: str, s: Served, step: int, r: MpcResult) -> None:
         """Count a retried or failed solve and report it as an event with the solver's own statuses."""
@@ -153,6 +170,7 @@ class Membership:
             agents[aid] = {"joined": s.joined is not None, "done": s.done, "lost": s.lost,
                            "given_up": s.given_up, "failed": s.failed, "losses": s.losses,
                            "lost_s": round(s.lost_total, 3), "rebuilt": s.rebuilt, "superseded": s.superseded,
+                           "late": s.late, "deferred": s.deferred, "tardy": s.tardy,
                            "laws_sent": s.law_sent,
                            "fallback": (lambda f: None if f is None else
                                         {"certificate": f.certificate, "level_nominal": f.level_nominal,
@@ -168,7 +186,7 @@ class Membership:
         all_step = [v for s in self.served.values() for v in s.step_ms]
         return {"agents": agents, "solve_ms": percentiles(all_solve), "step_ms": percentiles(all_step),
                 "decode_errors": self.decode_errors, "rejected": dict(self.rejected), "failed": self.failed,
-                "incarnation": self.incarnation, "timed_out": self.timed_out,
+                "incarnation": self.incarnation, "timed_out": self.timed_out, "ticks": self.tick_counters(),
                 "sessions": ({"impostor_attempts": self.sessions.impostor_attempts,
                               "unknown_sessions": self.sessions.unknown_sessions,
                               "bound": sorted(self.sessions.seen)}

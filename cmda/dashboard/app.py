@@ -50,8 +50,8 @@ from cmda.scenario.experiment import Signals
 from cmda.wire import keys, validate
 from cmda.wire import messages as msg
 
-TELEMETRY = (msg.AgentTelemetry, msg.CoordinatorTelemetry, msg.LinkTelemetry, msg.AgentInfo, msg.DesignInfo,
-             msg.Event)
+TELEMETRY = (msg.AgentTelemetry, msg.CoordinatorTelemetry, msg.CoordinatorTick, msg.LinkTelemetry, msg.AgentInfo,
+             msg.DesignInfo, msg.Event)
 VIEWS = ("auto", "fleet", "agents")
 # the per-agent rows the fleet view details only for focused agents: type -> (telemetry kind, agent of the message)
 _ROWS: dict[type, tuple[str, Callable[[Any], str]]] = {
@@ -61,9 +61,10 @@ _ROWS: dict[type, tuple[str, Callable[[Any], str]]] = {
 }
 _PEEKED = {peek_mod.AGENT: "agent", peek_mod.COORDINATOR: "coordinator", peek_mod.LINK: "link"}  # type id -> kind
 # telemetry kind -> (the message type it carries, its sender: "key" = the key's last chunk, None = not checked)
-KINDS: dict[str, tuple[type, str | None]] = {
+KINDS: dict[str, tuple[type | tuple[type, ...], str | None]] = {
     "agent": (msg.AgentTelemetry, "key"), "agent_info": (msg.AgentInfo, "key"), "event": (msg.Event, "key"),
-    "coordinator": (msg.CoordinatorTelemetry, keys.COORDINATOR), "design": (msg.DesignInfo, keys.COORDINATOR),
+    "coordinator": ((msg.CoordinatorTelemetry, msg.CoordinatorTick), keys.COORDINATOR),
+    "design": (msg.DesignInfo, keys.COORDINATOR),
     "link": (msg.LinkTelemetry, None),  # <agent>-up comes from the agent, <agent>-down from the coordinator
 }
 
@@ -192,35 +193,11 @@ class Dashboard:
         except Exception as exc:  # noqa: BLE001 - anything a hostile payload triggers
             self._drop("undecodable", f"{key}: {type(exc).__name__}: {exc}")
             return
-        try:
-            fleet = self.fleet
-            row = _ROWS.get(type(m)) if fleet is not None else None
-            if row is not None and self.fleet_every > 1:  # (type id, agent or link) as _sampled_out reads it
-                self._sizes[(m.TYPE_ID, m.link if isinstance(m, msg.LinkTelemetry) else row[1](m))] = len(payload)
-            if row is not None and not fleet.detailed(row[1](m)):  # type: ignore[union-attr]
-                # the fleet view: aggregated, not detailed (a row of this run: accept() checked the run id)
-                fleet.add(m)  # type: ignore[union-attr]
-                took = True
-                self.mapper.samples[row[0]] = self.mapper.samples.get(row[0], 0) + 1
-            else:
-                took = self.mapper.add(m)
-                if took and fleet is not None:
-                    fleet.add(m)
-            if took:
-                notes = self.coverage.add(m)
-                if fleet is None and self.view == "auto" and len(self.coverage) > self.fleet_threshold \
-                        and self.mode != "none":
-                    self._start_fleet(self.mapper.agents)
-                    self._emit([Focus(tuple(sorted(self.fleet.focus)))])  # type: ignore[union-attr]
-                    self.fleet.add(m)  # type: ignore[union-attr]
-                self._emit(self.mapper.drain())
-                if self.fleet is not None:
-                    self._emit(self.fleet.drain())
-                for note in notes:
-                    self._say(note.text.removeprefix("[dashboard] "))
-                    self.recording.log_event(note)
-            else:
-                self.ignored += 1
+        try:  # a coordinator tick holds the CoordinatorTelemetry of every agent it served (issue #22)
+            parts = m.rows() if isinstance(m, msg.CoordinatorTick) else (m,)
+            size = len(payload) // max(len(parts), 1)
+            for part in parts:
+                self._add(part, size)
         except Exception as exc:  # noqa: BLE001 - an observer must never take the caller down
             self._drop("invalid", f"{key}: {type(exc).__name__}: {exc}")
             return
@@ -257,6 +234,37 @@ class Dashboard:
             self._say(note.text.removeprefix("[dashboard] "))
             self.recording.log_event(note)
         return True
+
+    def _add(self, m: Any, size: int) -> None:
+        """One decoded row of this run (``size``: its share of the payload's bytes)."""
+        fleet = self.fleet
+        row = _ROWS.get(type(m)) if fleet is not None else None
+        if row is not None and self.fleet_every > 1:  # (type id, agent or link) as _sampled_out reads it
+            self._sizes[(m.TYPE_ID, m.link if isinstance(m, msg.LinkTelemetry) else row[1](m))] = size
+        if row is not None and not fleet.detailed(row[1](m)):  # type: ignore[union-attr]
+            # the fleet view: aggregated, not detailed (a row of this run: accept() checked the run id)
+            fleet.add(m)  # type: ignore[union-attr]
+            took = True
+            self.mapper.samples[row[0]] = self.mapper.samples.get(row[0], 0) + 1
+        else:
+            took = self.mapper.add(m)
+            if took and fleet is not None:
+                fleet.add(m)
+        if took:
+            notes = self.coverage.add(m)
+            if fleet is None and self.view == "auto" and len(self.coverage) > self.fleet_threshold \
+                    and self.mode != "none":
+                self._start_fleet(self.mapper.agents)
+                self._emit([Focus(tuple(sorted(self.fleet.focus)))])  # type: ignore[union-attr]
+                self.fleet.add(m)  # type: ignore[union-attr]
+            self._emit(self.mapper.drain())
+            if self.fleet is not None:
+                self._emit(self.fleet.drain())
+            for note in notes:
+                self._say(note.text.removeprefix("[dashboard] "))
+                self.recording.log_event(note)
+        else:
+            self.ignored += 1
 
     def tick(self) -> None:
         """Flush if the oldest buffered row is older than ``max_latency_s`` (call it when idle)."""
