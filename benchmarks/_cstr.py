@@ -147,6 +147,16 @@ def status_kind(status: str) -> str:
     return re.sub(r"\d[\d.e+-]*", "#", status.split(" (")[0])
 
 
+def record_step(r: dict[str, Any], state: dict[str, Any], o: dict[str, Any]) -> None:
+    """Append one closed-loop step (the state after it, ``u_m``, solve time, success, iterations) to ``r``."""
+    r["x"].append(state["x"])
+    r["um"].append(o["u_m"])
+    r["ms"].append(o["ms"])
+    r["ok"].append(o["res"].ok)
+    r["it"].append(o["res"].iterations)
+    r["retried"] += int(getattr(o["res"], "retried", False))
+
+
 def run(scen: str, adapt: bool, steps: int, with_dompc: bool) -> dict[str, Any]:
     from coordinator.mpc import targets
 
@@ -165,12 +175,7 @@ def run(scen: str, adapt: bool, steps: int, with_dompc: bool) -> dict[str, Any]:
             if k == "exact ipopt (warm)":
                 log.append((t, o["x"], o["u_a"], o["res"]))
             r = rec[k]
-            r["x"].append(st[k]["x"])
-            r["um"].append(o["u_m"])
-            r["ms"].append(o["ms"])
-            r["ok"].append(o["res"].ok)
-            r["it"].append(o["res"].iterations)
-            r["retried"] += int(getattr(o["res"], "retried", False))
+            record_step(r, st[k], o)
             key = status_kind(o["res"].status)
             r["status"][key] = r["status"].get(key, 0) + 1
     res: dict[str, Any] = {"scenario": scen, "mode": "adaptive" if adapt else "baseline", "steps": steps,

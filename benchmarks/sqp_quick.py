@@ -68,13 +68,7 @@ def loop(scen: str, adapt: bool, steps: int, with_dompc: bool) -> dict:
         order = names if t % 2 == 0 else names[::-1]
         for k in order:
             o = cstr.step(st[k], t, solve[k], a, exp.Gamma, exp.epsilon, lost=lost)
-            r = rec[k]
-            r["x"].append(st[k]["x"])
-            r["um"].append(o["u_m"])
-            r["ms"].append(o["ms"])
-            r["ok"].append(o["res"].ok)
-            r["it"].append(o["res"].iterations)
-            r["retried"] += int(getattr(o["res"], "retried", False))
+            cstr.record_step(rec[k], st[k], o)
     xr, ur = ref.window(0, steps)
     out = {"scenario": scen, "mode": "adaptive" if adapt else "baseline", "steps": steps,
            "load": [round(load0, 2), round(os.getloadavg()[0], 2)], "solvers": {}}

@@ -36,9 +36,11 @@ from cmda.wire.messages import Command, CoordinatorTick
 from coordinator.batching import BATCH_MIN, BatchSolver, Job
 from coordinator.controller import CommandPlan, Joined
 from coordinator.served import KEPT, Served
-from coordinator.ticks import Due, ewma, schedule
+from coordinator.ticks import Due, ahead, ewma, schedule
 
 INTERNAL = "internal-error"
+FAIR_HOLD_S = 1.0  # fair shares (coordinator.ticks.ahead) hold this long after the last overloaded tick
+ACTIVE_PERIODS = 3  # an agent is active (counts for the fair share) while it sent within this many periods
 JOIN_BUDGET_S = 0.02  # joins (governor, MPC) per turn of run(), the others wait for the next turn: serving goes on
 IDS_BYTES = 60_000  # agent ids per CoordinatorTick (its ``agents`` string has a u16 length)
 
@@ -79,6 +81,20 @@ class Serving:
         self.tardy = 0
         self.tick_ms: deque[float] = deque(maxlen=KEPT)
         self._overload_note: tuple[float, int, int] | None = None  # (when last reported, late, deferred then)
+        self._fair_until = 0.0  # wall clock: fair shares apply until then (FAIR_HOLD_S after an overloaded tick)
+        self._fair_serves: dict[str, int] = {}  # serves per active agent since this overload began
+        self._fair_floor = 0  # the least of them
+
+    def _ahead(self, wall: float) -> set[str]:
+        """While overloaded: the agents served more often than the least-served active one (coordinator.ticks)."""
+        if wall >= self._fair_until:
+            return set()
+        period = getattr(self.clock, "period", None) or 0.0
+        active = {a for a, s in self.served.items()
+                  if s.active and wall - s.last_seen <= ACTIVE_PERIODS * period}
+        self._fair_serves = {a: n for a, n in self._fair_serves.items() if a in active}
+        held, self._fair_floor = ahead(self._fair_serves, active)
+        return held
 
     def _deadline(self, step: int, send_time: float) -> float | None:
         """When the agent closes the window of ``step`` (realtime; the join has no deadline)."""
@@ -95,12 +111,20 @@ class Serving:
 
     def _serve_tick(self, reqs: list[Request]) -> None:
         t0 = time.perf_counter()
-        plan = schedule([Due(r.aid, r.deadline, r.s.served_order, r.s.cost_s or 0.0) for r in reqs], self._wall())
+        wall = self._wall()
+        held_back = self._ahead(wall)
+        plan = schedule([Due(r.aid, r.deadline, r.s.served_order, r.s.cost_s or 0.0, r.aid in held_back)
+                         for r in reqs], wall)
+        if plan.overloaded or plan.late:
+            if wall >= self._fair_until:  # a new overload: fair shares counted from here
+                self._fair_serves, self._fair_floor = {}, 0
+            self._fair_until = wall + FAIR_HOLD_S
         by = {r.aid: r for r in reqs}
         for aid in plan.late:
             by[aid].s.late += 1
-        for aid in plan.deferred:
+        for aid in plan.deferred + plan.held:
             by[aid].s.deferred += 1
+        self.deferred += len(plan.held)
         for aid in plan.tardy:
             by[aid].s.tardy += 1
         self.tardy += len(plan.tardy)
@@ -113,6 +137,7 @@ class Serving:
         now = self._monotonic()
         for r in served:
             s = r.s
+            self._fair_serves[r.aid] = self._fair_serves.get(r.aid, self._fair_floor) + 1  # a newcomer: at the floor
             self._served_n += 1
             s.last_step, s.served_at, s.served_order = r.step, now, self._served_n
             s.x_hat, s.u_a = np.asarray(r.x, float), np.asarray(r.u_a, float)

@@ -16,6 +16,14 @@ then decides, from each due agent's deadline, when it was last served and what s
 The first agent in that order is always served (even when its cost estimate is larger than its
 slack): a tick always makes progress, and an estimate that is too pessimistic cannot starve anyone.
 Agents without a deadline (lockstep, an agent's join) are never late nor deferred.
+
+* **held** (fair shares under overload): oldest-served-first is fair only among the agents of one tick.
+  An agent whose observations arrive between the others' gets ticks of its own and is served nearly
+  every step while the crowded ones share what is left (measured: 96 and 83 serves against 26-28 of six
+  agents at 20 Hz with a 15 ms solve). So while the coordinator is overloaded the caller marks an agent
+  ``ahead`` when it has been served more than once more often than the least-served active agent since
+  the overload began (:func:`ahead`), and such an agent is not served (``held``, counted as deferred) even when the
+  coordinator would be idle: that time goes to the agents behind it, whose observations come next.
 """
 
 from __future__ import annotations
@@ -32,6 +40,7 @@ class Due:
     deadline: float | None  # by when its command must be out (the caller's clock); None: no deadline
     served_at: float        # when it was last served (any clock, or an order of service: only the order matters)
     cost: float             # estimated time to serve it (seconds; 0 when unknown)
+    ahead: bool = False     # overloaded, and served more than the least-served active agent (:func:`ahead`)
 
 
 @dataclass(frozen=True)
@@ -40,9 +49,11 @@ class TickPlan:
     late: tuple[str, ...]      # past their deadline already, in an overloaded tick: dropped
     deferred: tuple[str, ...]  # would miss their deadline behind the served ones: not served this tick
     tardy: tuple[str, ...] = ()  # past their deadline already, served last (the tail of ``serve``)
+    held: tuple[str, ...] = ()   # ahead of their fair share while overloaded: not served this tick
 
     @property
     def overloaded(self) -> bool:
+        """Capacity ran out in this tick (deferred); holding an agent back for fairness is not overload."""
         return bool(self.deferred)
 
 
@@ -52,8 +63,11 @@ def schedule(due: Sequence[Due], now: float) -> TickPlan:
     past: list[str] = []
     serve: list[str] = []
     deferred: list[str] = []
+    held = tuple(d.aid for d in sorted(due, key=lambda d: d.aid) if d.ahead and d.deadline is not None)
     t = now
     for d in sorted(due, key=lambda d: (d.served_at, d.aid)):
+        if d.aid in held:
+            continue
         if d.deadline is not None and d.deadline <= now:
             past.append(d.aid)
         elif d.deadline is None or not serve or t + d.cost <= d.deadline:
@@ -62,8 +76,19 @@ def schedule(due: Sequence[Due], now: float) -> TickPlan:
         else:
             deferred.append(d.aid)
     if deferred:
-        return TickPlan(tuple(serve), tuple(past), tuple(deferred))
-    return TickPlan(tuple(serve + past), (), (), tuple(past))
+        return TickPlan(tuple(serve), tuple(past), tuple(deferred), (), held)
+    return TickPlan(tuple(serve + past), (), (), tuple(past), held)
+
+
+def ahead(serves: dict[str, int], active: set[str], slack: int = 1) -> tuple[set[str], int]:
+    """The agents served more than ``slack`` times more often than the least-served one since the overload
+    began, and that least count. ``serves`` holds only active agents (the caller drops an agent that stopped
+    sending, and a newcomer starts at the least count: neither holds the others back)."""
+    counts = [n for a, n in serves.items() if a in active]
+    if not counts:
+        return set(), 0
+    floor = min(counts)
+    return {a for a, n in serves.items() if a in active and n > floor + slack}, floor
 
 
 def ewma(old: float | None, new: float, weight: float = 0.2) -> float:

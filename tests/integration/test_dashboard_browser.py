@@ -17,21 +17,16 @@ from __future__ import annotations
 
 import base64
 import importlib.util
-import json
 import os
 import re
 import signal
-import subprocess
 import time
-import urllib.request
 from pathlib import Path
 
 import pytest
-from _browser import CDP, chromium_binary, screenshot_stats
+from _browser import chromium_binary, screenshot_stats, start_chromium, stop_chromium
 from _rrd import missing_steps
 from _runtime_helpers import SCENARIO, assert_verdict_ok_or_late, cmda_argv
-
-from cmda.transport.base import free_port
 
 pytestmark = pytest.mark.integration
 
@@ -67,23 +62,7 @@ def test_web_viewer_shows_a_realtime_run_over_zenoh_in_headless_chromium(tmp_pat
     run.wait_output("the web viewer stays up until Ctrl-C", 120, stream="stderr")
     chrome = None
     try:
-        dbg = free_port()
-        chrome = subprocess.Popen(
-            [chrome_bin, "--headless", "--no-sandbox", "--remote-debugging-address=127.0.0.1",
-             f"--remote-debugging-port={dbg}", "--remote-allow-origins=*", f"--user-data-dir={tmp_path / 'profile'}",
-             "--no-first-run",
-             "--use-angle=swiftshader", "--enable-unsafe-swiftshader", f"--window-size={WIDTH},{HEIGHT}",
-             "about:blank"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-        tabs = None
-        for _ in range(150):
-            try:
-                tabs = json.load(urllib.request.urlopen(f"http://127.0.0.1:{dbg}/json", timeout=2))
-                break
-            except OSError:
-                time.sleep(0.1)
-        assert tabs, "Chromium's DevTools endpoint did not come up"
-        cdp = CDP(next(t for t in tabs if t["type"] == "page")["webSocketDebuggerUrl"])
-        cdp.call("Emulation.setDeviceMetricsOverride", width=WIDTH, height=HEIGHT, deviceScaleFactor=1, mobile=False)
+        chrome, cdp = start_chromium(chrome_bin, tmp_path / "profile", WIDTH, HEIGHT)
         t0 = time.monotonic()
         sep = "&" if "?" in url else "?"
         cdp.call("Page.navigate", url=url + sep + "renderer=webgl")  # SwiftShader has WebGL, not WebGPU
@@ -140,13 +119,8 @@ def test_web_viewer_shows_a_realtime_run_over_zenoh_in_headless_chromium(tmp_pat
             img.parent.mkdir(parents=True, exist_ok=True)
             img.write_bytes(png)
     finally:
-        if chrome is not None and chrome.poll() is None:
-            os.killpg(chrome.pid, signal.SIGTERM)
-            try:
-                chrome.wait(10)
-            except subprocess.TimeoutExpired:
-                os.killpg(chrome.pid, signal.SIGKILL)
-                chrome.wait(5)
+        if chrome is not None:
+            stop_chromium(chrome)
     # the run is over (or ends now): Ctrl-C ends the kept web viewer and the run exits 0 with its outputs
     run.wait_output("the web viewer stays up until Ctrl-C", 120, stream="stderr")
     run.signal(signal.SIGINT)

@@ -105,7 +105,8 @@ def test_an_overloaded_coordinator_serves_every_agent_in_turn_and_reports_it(tmp
     print(f"\nserved per agent {solves}; while all ran ({last - first + 1} ticks, {overloaded} overloaded) {together}; "
           f"ticks {ticks}")
     assert overloaded > 0
-    # nobody starves; an agent whose observations arrive when the others' do not is served more (its ticks are
-    # not crowded): runs here gave a spread of 1.1-1.8x between the most and the least served
-    assert min(together.values()) >= 5 and min(together.values()) >= 0.3 * max(together.values()), together
+    # nobody starves, and an agent whose observations arrive when the others' do not is not served more (its
+    # ticks are not crowded, but fair shares hold it back: coordinator.ticks.ahead); before them, a quiet run
+    # here gave 96 and 83 against 26-28, after them 39-42 each
+    assert min(together.values()) >= 5 and min(together.values()) >= 0.75 * max(together.values()), together
     assert sum(v["deferred"] for v in c["agents"].values()) == ticks["deferred"]

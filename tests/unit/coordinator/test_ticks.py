@@ -65,3 +65,18 @@ def test_under_overload_no_agent_starves():
     # first come, first served (the order the inbox delivered, every tick the same) starves all but two
     fifo = _simulate(lambda due, now: [d.aid for d in due][:2])
     assert len(fifo) == 2
+
+
+def test_an_agent_ahead_of_its_fair_share_is_held_even_alone():
+    """Under overload an agent that got ticks of its own is held back (not served, counted apart from capacity)."""
+    from coordinator.ticks import ahead
+
+    assert ahead({"a1": 9, "a2": 5, "a3": 4, "a4": 3}, {"a1", "a2", "a3", "a4"}) == ({"a1", "a2"}, 3)
+    assert ahead({"a1": 9, "a3": 3}, {"a1"}) == (set(), 9)  # a3 stopped sending: it does not hold a1 back
+    assert ahead({"a1": 2}, set()) == (set(), 0)
+    plan = schedule([Due("a1", 10.0, 0, 0.01, ahead=True)], 0.0)
+    assert plan.serve == () and plan.held == ("a1",) and not plan.overloaded
+    plan = schedule([Due("a1", 10.0, 0, 0.01, ahead=True), Due("a3", 10.0, 5, 0.01)], 0.0)
+    assert plan.serve == ("a3",) and plan.held == ("a1",)
+    plan = schedule([Due("a1", None, 0, 0.01, ahead=True)], 0.0)  # no deadline (lockstep, a join): served
+    assert plan.serve == ("a1",) and plan.held == ()
