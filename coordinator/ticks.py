@@ -22,8 +22,9 @@ Agents without a deadline (lockstep, an agent's join) are never late nor deferre
   every step while the crowded ones share what is left (measured: 96 and 83 serves against 26-28 of six
   agents at 20 Hz with a 15 ms solve). So while the coordinator is overloaded the caller marks an agent
   ``ahead`` when it has been served more than once more often than the least-served active agent since
-  the overload began (:func:`ahead`), and such an agent is not served (``held``, counted as deferred) even when the
-  coordinator would be idle: that time goes to the agents behind it, whose observations come next.
+  the overload began (:func:`ahead`), and such an agent is not served (``held``, counted as deferred)
+  even when the coordinator would be idle: that time goes to the agents behind it, whose observations
+  come next.
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ class Due:
     deadline: float | None  # by when its command must be out (the caller's clock); None: no deadline
     served_at: float        # when it was last served (any clock, or an order of service: only the order matters)
     cost: float             # estimated time to serve it (seconds; 0 when unknown)
-    ahead: bool = False     # overloaded, and served more than the least-served active agent (:func:`ahead`)
+    ahead: bool = False     # overloaded, and served over once more than the least-served active agent (ahead)
 
 
 @dataclass(frozen=True)
