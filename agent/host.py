@@ -14,6 +14,10 @@ one agent per process has -- and drives them all from one thread:
    vectorized :func:`agent.core.step_batch` over their stacked states, the others one by one;
    then go back to 2 for those agents (their next window opens at its tick).
 
+Restart state: one file for the whole host (:mod:`agent.hoststate`), rewritten at most once per sample
+time after the turns' rows have been streamed to the agents' records, instead of one file per agent and
+step (``state_files``, what an agent alone does).
+
 The order in which one agent sees its own messages and steps is the one it would see alone, so a
 lockstep run gives the same trajectories hosted or not (tests/integration/test_swarm.py). The
 coordinator does not know or care: each agent still publishes on ``obs/<id>`` and reads
@@ -30,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from agent import core
+from agent import core, hoststate
 from agent.node import AgentNode
 from cmda.node.clock import Clock
 from cmda.scenario.experiment import Experiment
@@ -56,8 +60,12 @@ class AgentHost:
     def __init__(self, exp: Experiment, agent_ids: Sequence[str], transport: Transport, run_id: str, *,
                  clock: Callable[[], Clock], adapt: bool = True, steps: int | None = None,
                  uplinks: Mapping[str, Any] | None = None, state_files: Mapping[str, Path] | None = None,
-                 record_dir: Path | None = None, monotonic: Callable[[], float] = time.monotonic):
-        """``clock()`` makes one clock per agent (each is anchored at its own join)."""
+                 state_file: Path | None = None, record_dir: Path | None = None,
+                 monotonic: Callable[[], float] = time.monotonic):
+        """``clock()`` makes one clock per agent (each is anchored at its own join). Restart state: one file
+        for the whole host (``state_file``, :mod:`agent.hoststate`) or one per agent (``state_files``)."""
+        if state_file is not None and state_files:
+            raise ValueError("AgentHost: expected state_file (one for the host) or state_files (one per agent)")
         self._wake: queue.SimpleQueue = queue.SimpleQueue()
         self._monotonic = monotonic
         self.nodes: list[AgentNode] = []
@@ -75,6 +83,44 @@ class AgentHost:
         self.batched_steps = 0  # agent-steps applied in them
         self.single_steps = 0   # agent-steps applied one by one (no batch key, or alone in the turn)
         self._started = False
+        self.state_file = Path(state_file) if state_file is not None else None
+        self.persist_period = hoststate.PERSIST_PERIODS * exp.dt  # wall-clock seconds between host state files
+        self._persisted_at = -np.inf
+        self.state_writes = 0   # host state files written
+        self._dirty = False     # agents have stepped since the last one
+
+    def resume(self) -> list[AgentNode]:
+        """Restore every agent found in the host's state file (or in its own, per agent); the nodes resumed.
+        ValueError names the file and what does not match."""
+        if self.state_file is None:
+            return [n for n in self.nodes if n.resume()]
+        if not self.state_file.exists():
+            return []
+        snaps = hoststate.read(self.state_file)
+        resumed = []
+        for n in self.nodes:
+            snap = snaps.get(n.sender)
+            if snap is None:
+                continue
+            try:
+                hoststate.restore(n.engine, snap)
+            except ValueError as exc:
+                raise ValueError(f"{self.state_file}: agent {n.sender}: {exc}") from None
+            n.log("info", f"resumed at step {snap['step']} with the learned weights of {self.state_file}")
+            resumed.append(n)
+        return resumed
+
+    def persist(self, force: bool = False) -> bool:
+        """Write the host's state file if a period has passed since the last one (or ``force``); True: written."""
+        if self.state_file is None:
+            return False
+        now = self._monotonic()
+        if not force and now - self._persisted_at < self.persist_period:
+            return False
+        hoststate.write(self.state_file, ((n.sender, n.engine.snapshot()) for n in self.nodes))
+        self._persisted_at, self._dirty = now, False
+        self.state_writes += 1
+        return True
 
     @property
     def done(self) -> bool:
@@ -110,6 +156,8 @@ class AgentHost:
             touched.update(np.flatnonzero(due <= self._monotonic()).tolist())
             if touched:
                 self._turn(touched, due, active)
+        if self._dirty:
+            self.persist(force=True)
 
     def poll(self) -> int:
         """One non-blocking turn of every agent (tests; the in-process scheduler); the agents stepped."""
@@ -138,6 +186,9 @@ class AgentHost:
                     d = n.due(self.timeout)
                     due[i] = np.inf if d is None else d
             work = [i for i, _ in pending if active[i]]  # their next window may be due at once (lockstep)
+        self._dirty |= stepped > 0
+        if self._dirty:  # after the records have the rows (each node streamed its own in apply)
+            self.persist(force=self.done)
         return stepped
 
     def _apply(self, pending: list[tuple[int, Any]]) -> None:
@@ -161,4 +212,4 @@ class AgentHost:
 
     def counters(self) -> dict[str, Any]:
         return {"agents": len(self.nodes), "batches": self.batches, "batched_steps": self.batched_steps,
-                "single_steps": self.single_steps}
+                "single_steps": self.single_steps, "state_writes": self.state_writes}

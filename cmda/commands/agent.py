@@ -48,7 +48,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--state-file", metavar="FILE.npz",
                    help="one agent: persist (step, x, K) after every step and resume from it after a restart")
     g.add_argument("--state-dir", metavar="DIR",
-                   help="the same for every agent of this process, in DIR/agent-<id>.npz")
+                   help="the same for every agent of this process: DIR/agent-<id>.npz for one agent, one file "
+                        "DIR/host-<host>.npz for a host of several (rewritten at most once per dt)")
     add_await_dashboard(p)
 
 
@@ -76,8 +77,10 @@ def run(args: argparse.Namespace) -> int:
         except FileNotFoundError as exc:
             raise CliError(str(exc)) from None
         record_dir = Path(args.record_dir) if args.record_dir else None
-        if args.state_dir:
-            files = {a: Path(args.state_dir) / f"agent-{a}.npz" for a in ids}
+        if args.state_dir and len(ids) > 1:  # a host: one file for all its agents (agent/hoststate.py)
+            files = {}
+        elif args.state_dir:
+            files = {ids[0]: Path(args.state_dir) / f"agent-{ids[0]}.npz"}
         else:
             files = {ids[0]: Path(args.state_file)} if args.state_file else {}
         if len(ids) == 1:
@@ -93,16 +96,16 @@ def run(args: argparse.Namespace) -> int:
 
             driver = AgentHost(exp, ids, tr, rid, clock=lambda: make_clock(args.clock, exp.dt, exp.runtime.deadline,
                                                                            args.time_scale),
-                               adapt=not args.no_adapt, steps=args.steps, uplinks=uplinks, state_files=files,
+                               adapt=not args.no_adapt, steps=args.steps, uplinks=uplinks,
+                               state_file=(Path(args.state_dir) / f"host-{args.host or ids[0]}.npz"
+                                           if args.state_dir else None),
                                record_dir=record_dir)
             nodes = driver.nodes
-        resumed = []
-        for node in nodes:
-            try:
-                if node.resume():
-                    resumed.append(f"{node.sender} at step {node.resumed_from}")
-            except (ValueError, OSError, KeyError) as exc:
-                raise CliError(f"--state-{'file' if args.state_file else 'dir'}: {exc}") from None
+        try:
+            back = driver.resume() if len(ids) > 1 else [n for n in nodes if n.resume()]
+        except (ValueError, OSError, KeyError) as exc:
+            raise CliError(f"--state-{'file' if args.state_file else 'dir'}: {exc}") from None
+        resumed = [f"{node.sender} at step {node.resumed_from}" for node in back]
         if resumed:
             print(f"{who}: resumed {', '.join(resumed[:5])}{' ...' if len(resumed) > 5 else ''} "
                   f"({len(resumed)} of {len(nodes)}; learned weights restored)", flush=True)

@@ -19,7 +19,8 @@ the run does not depend on it. The dashboard's closing report is ``logs/dashboar
 
 Supervision (issue #20, docs/reliability.md): a node that dies by a signal (SIGKILL, SIGSEGV, the OOM
 killer: an outside fault) is restarted by the scenario's ``runtime.restart`` policy, after a backoff
-that doubles per restart: an agent with its state file (``<work>/state/agent-<id>.npz``: it resumes
+that doubles per restart: an agent with its state file (``<work>/state/agent-<id>.npz``, a host of many
+agents ``host-<name>.npz``: it resumes
 its step, state and learned ``K`` exactly), the coordinator with ``--resume`` on the same endpoint and
 certificates (a new incarnation; the agents follow it, and it rebuilds their controllers from their
 reports). Every node streams its record (``cmda.records``), so a killed incarnation's record ends at its

@@ -126,7 +126,8 @@ def test_agents_is_refused_for_a_list_of_agents(tmp_path):
 @pytest.mark.timeout(400)
 def test_a_host_killed_is_restarted_and_each_of_its_agents_resumes_from_its_state_file(tmp_path):
     """SIGKILL of a host process: the launcher restarts it as one node (runtime.restart) and every one of its
-    agents resumes from its own state file (its step, state and learned K exactly); the others go on."""
+    agents resumes from the host's state file (agent/hoststate.py: its step, state and learned K exactly, at
+    the step of the last write); the others go on."""
     import json
     import signal
     import subprocess
