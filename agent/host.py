@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from agent import core, hoststate
+from agent.hostwire import BATCH, HostLink
 from agent.node import AgentNode
 from cmda.node.clock import Clock
 from cmda.scenario.experiment import Experiment
@@ -60,7 +61,7 @@ class AgentHost:
     def __init__(self, exp: Experiment, agent_ids: Sequence[str], transport: Transport, run_id: str, *,
                  clock: Callable[[], Clock], adapt: bool = True, steps: int | None = None,
                  uplinks: Mapping[str, Any] | None = None, state_files: Mapping[str, Path] | None = None,
-                 state_file: Path | None = None, record_dir: Path | None = None,
+                 state_file: Path | None = None, record_dir: Path | None = None, host: str | None = None,
                  monotonic: Callable[[], float] = time.monotonic):
         """``clock()`` makes one clock per agent (each is anchored at its own join). Restart state: one file
         for the whole host (``state_file``, :mod:`agent.hoststate`) or one per agent (``state_files``)."""
@@ -79,6 +80,17 @@ class AgentHost:
             node.meta_period = max(node.meta_period, META_PER_AGENT_S * len(agent_ids))
             self.nodes.append(node)
         self.timeout = exp.runtime.coordinator_timeout
+        # runtime.host_messages: one observation batch per turn, one command batch per coordinator tick
+        self.link: HostLink | None = None
+        if exp.runtime.host_messages:
+            self.link = HostLink(run_id, host or agent_ids[0], transport, self._wake, [n.shapes for n in self.nodes],
+                                 monotonic=monotonic)
+            origin = self.nodes[0].clock.now() if hasattr(self.nodes[0].clock, "now") else 0.0  # the clocks' time base
+            for n in self.nodes:
+                n.obs_sink = self.link.send
+                if hasattr(n.clock, "align"):  # realtime: all its agents tick together (one batch per tick)
+                    n.clock.align(origin)
+        self._inboxes = {n.sender: n.inbox for n in self.nodes}
         self.batches = 0        # vectorized calls of agent.core.step_batch
         self.batched_steps = 0  # agent-steps applied in them
         self.single_steps = 0   # agent-steps applied one by one (no batch key, or alone in the turn)
@@ -131,6 +143,7 @@ class AgentHost:
         for n in self.nodes:
             n.start()
         self._started = True
+        self._flush()
 
     def run(self, stop: Any = None) -> None:
         """Start, then drive every agent until each has finished (or ``stop`` is set)."""
@@ -149,6 +162,9 @@ class AgentHost:
                 except queue.Empty:
                     pass
             while True:  # everything that has arrived: one turn per agent, then one batch
+                if BATCH in touched:  # a command batch: its rows into the agents' inboxes (they wake us again)
+                    touched.discard(BATCH)
+                    self.link.distribute(self._inboxes)  # type: ignore[union-attr]
                 try:
                     touched.add(self._wake.get_nowait())
                 except queue.Empty:
@@ -167,6 +183,8 @@ class AgentHost:
                 self._wake.get_nowait()
             except queue.Empty:
                 break
+        if self.link is not None:
+            self.link.distribute(self._inboxes)
         return self._turn(range(M), np.full(M, np.inf), np.ones(M, bool))
 
     def _turn(self, which: Any, due: np.ndarray, active: np.ndarray) -> int:
@@ -186,10 +204,15 @@ class AgentHost:
                     d = n.due(self.timeout)
                     due[i] = np.inf if d is None else d
             work = [i for i, _ in pending if active[i]]  # their next window may be due at once (lockstep)
+        self._flush()
         self._dirty |= stepped > 0
         if self._dirty:  # after the records have the rows (each node streamed its own in apply)
             self.persist(force=self.done)
         return stepped
+
+    def _flush(self) -> None:
+        if self.link is not None:
+            self.link.flush()
 
     def _apply(self, pending: list[tuple[int, Any]]) -> None:
         groups: dict[Any, list[tuple[int, Any]]] = {}
@@ -212,4 +235,5 @@ class AgentHost:
 
     def counters(self) -> dict[str, Any]:
         return {"agents": len(self.nodes), "batches": self.batches, "batched_steps": self.batched_steps,
-                "single_steps": self.single_steps, "state_writes": self.state_writes}
+                "single_steps": self.single_steps, "state_writes": self.state_writes,
+                "host_messages": self.link.counters() if self.link is not None else None}

@@ -99,6 +99,7 @@ class AgentNode(Contact, Records, Hosted, NodeBase):
         self._started = False
         self._open: int | None = None  # the step whose window is open (its observation is out)
         self.batched = False  # hosted (agent/host.py): a closed window's step waits in _pending for the host
+        self.obs_sink: Any = None  # hosted with runtime.host_messages: observations go to the host's batch
         self._pending: tuple[bool, bool] | None = None  # (received, deadline_missed) of the step to apply
         self._heard_at = 0.0  # monotonic time of the last message or opened window (the host's silence check)
         self._done_at: float | None = None
@@ -150,7 +151,10 @@ class AgentNode(Contact, Records, Hosted, NodeBase):
 
     def _publish_obs(self, final: bool = False) -> None:
         t = self.engine.step
-        data = codec.encode(self.engine.observation(self.header(t), sent_at=time.perf_counter(), final=final))
+        obs = self.engine.observation(self.header(t), sent_at=time.perf_counter(), final=final)
+        if self.obs_sink is not None and self.uplink is None and not final:
+            return self.obs_sink(obs)  # its host's batch of this turn (agent/hostwire.py)
+        data = codec.encode(obs)
         if self.uplink is None or final or t == 0:
             # the join (step 0) and the final observation are control-plane: never emulated
             self.tr.publish(self._k_obs, data)
@@ -213,8 +217,11 @@ class AgentNode(Contact, Records, Hosted, NodeBase):
         self._heard_at = self._monotonic()
         if key.startswith(TOKEN):
             return self._on_token(key[len(TOKEN):], payload == b"1")
-        msg = self.accept(payload, (Command, Envelope, FallbackLaw, FinalAck), sender=keys.COORDINATOR,
-                          max_bytes=self._max_env)
+        if isinstance(payload, Command):  # a row of its host's CommandBatch, which the host accepted as a whole
+            msg: Any = payload
+        else:
+            msg = self.accept(payload, (Command, Envelope, FallbackLaw, FinalAck), sender=keys.COORDINATOR,
+                              max_bytes=self._max_env)
         if isinstance(msg, FinalAck):
             if self.done and msg.incarnation == self.gate.current:
                 self.final_acked = True

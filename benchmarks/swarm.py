@@ -14,7 +14,14 @@ without the report and figures). Measured:
   start, resolve their agents, open their session and join);
 * ``miss_rate``: deadline misses over agent-steps after the first second (steps >= 1 s / dt), as issue
   #22's table counts them, with ``agents_with_misses``;
-* the agents' round trip p50/p99 (median over agents), the hosts' batching counters (from their logs).
+* the agents' round trip p50/p99 (median over agents), the hosts' batching counters (from their logs);
+* CPU seconds and peak RSS per process (the coordinator, each host; sampled with psutil every 0.25 s), and
+  the CPU per agent-step of the coordinator and of all processes (start-up included). ``--clock lockstep``
+  runs without deadlines: its CPU per agent-step is what a realtime run needs whatever the load, so
+  ``M x 20 Hz x`` that against the machine's 2 cores says how far realtime is.
+
+``--host-messages both`` (the default) runs each hosted ``M`` twice, without and with per-host batched
+messages (``runtime.host_messages``), the first the baseline of the second.
 
 The baseline in the same command is ``M = 10`` one process per agent (today's default for small ``M``).
 The result goes to ``runs/benchmarks/swarm.json`` (``--out``). Nothing here is asserted.
@@ -39,15 +46,73 @@ sys.path.insert(0, str(ROOT))
 from benchmarks._out import add_out_argument, write_result  # noqa: E402
 
 
-def one(M: int, steps: int, per_process: int | None, work: Path) -> dict:
+class _Sampler:
+    """CPU seconds and peak RSS of every child process of the run (the launcher runs in this process), by role
+    (``coordinator``, ``host-h1``, ``agent-a1``, ...), sampled every 0.25 s until stopped (psutil)."""
+
+    def __init__(self) -> None:
+        import threading
+
+        self.cpu: dict[str, float] = {}
+        self.rss: dict[str, float] = {}
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._loop, daemon=True)
+        self._t.start()
+
+    @staticmethod
+    def _role(cmd: list[str]) -> str | None:
+        if "coordinator" in cmd:
+            return "coordinator"
+        if "--host" in cmd:
+            return "host-" + cmd[cmd.index("--host") + 1]
+        if "--id" in cmd:
+            return "agent-" + cmd[cmd.index("--id") + 1]
+        if "dashboard" in cmd:
+            return "dashboard"
+        return None
+
+    def _loop(self) -> None:
+        import psutil
+
+        me = psutil.Process()
+        while not self._stop.wait(0.25):
+            for p in me.children(recursive=True):
+                try:
+                    role = self._role(p.cmdline())
+                    if role is None:
+                        continue
+                    t = p.cpu_times()
+                    self.cpu[role] = max(self.cpu.get(role, 0.0), t.user + t.system)
+                    self.rss[role] = max(self.rss.get(role, 0.0), p.memory_info().rss / 2**20)
+                except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess, ValueError, IndexError):
+                    continue
+
+    def stop(self) -> dict:
+        self._stop.set()
+        self._t.join(2)
+        agents = {k: v for k, v in self.cpu.items() if k.startswith(("host-", "agent-"))}
+        return {"coordinator_cpu_s": round(self.cpu.get("coordinator", 0.0), 1),
+                "agent_processes_cpu_s": round(sum(agents.values()), 1),
+                "cpu_s": {k: round(v, 1) for k, v in sorted(self.cpu.items()) if not k.startswith("agent-")},
+                "peak_rss_mb": {k: round(v) for k, v in sorted(self.rss.items()) if not k.startswith("agent-")}
+                | ({"agent (max)": round(max(v for k, v in self.rss.items() if k.startswith("agent-")))}
+                   if any(k.startswith("agent-") for k in self.rss) else {})}
+
+
+def one(M: int, steps: int, per_process: int | None, work: Path, host_messages: bool = False,
+        clock: str = "realtime") -> dict:
     import cmda
     from cmda.harness import report
     from cmda.harness.execute import execute
     from cmda.harness.packing import pack
 
-    exp = cmda.load(ROOT / "scenarios" / "swarm.yaml").replace(agents={"count": M})
+    exp = cmda.load(ROOT / "scenarios" / "swarm.yaml").replace(agents={"count": M},
+                                                               runtime={"host_messages": host_messages})
+    work.mkdir(parents=True, exist_ok=True)
     scen = work / f"swarm-{M}.yaml"
     scen.write_text(exp.to_yaml())
+    run = work / f"run-{M}{'-hm' if host_messages else ''}"
+    sampler = _Sampler()
     first: list[float] = []
 
     def progress(k: int) -> None:
@@ -56,16 +121,17 @@ def one(M: int, steps: int, per_process: int | None, work: Path) -> dict:
 
     t0 = time.monotonic()
     w0 = time.time()
-    res = execute(exp.resolved, scen, work / f"run-{M}", mode="adaptive", transport="zenoh", clock="realtime",
+    res = execute(exp.resolved, scen, run, mode="adaptive", transport="zenoh", clock=clock,
                   time_scale=1.0, steps=steps, viewer="none", zenoh_config=None, progress=progress,
                   agents_per_process=per_process)
     wall = time.monotonic() - t0
-    ready = work / f"run-{M}" / "logs" / "coordinator.ready"
+    usage = sampler.stop()
+    ready = run / "logs" / "coordinator.ready"
     dt = exp.dt
     skip = int(round(1.0 / dt))
     misses = total = with_misses = 0
     rtt50, rtt99 = [], []
-    _, _, records = report.load_nodes(work / f"run-{M}" / "nodes", exp.resolved)
+    _, _, records = report.load_nodes(run / "nodes", exp.resolved)
     for aid in exp.agent_ids:
         dm = np.asarray(records[aid][0]["deadline_missed"])[skip:]
         misses += int(dm.sum())
@@ -76,12 +142,16 @@ def one(M: int, steps: int, per_process: int | None, work: Path) -> dict:
             rtt50.append(r["p50"])
             rtt99.append(r["p99"])
     hosts = []
-    for log in sorted((work / f"run-{M}" / "logs").glob("host-*.log")):
+    for log in sorted((run / "logs").glob("host-*.log")):
         m = re.search(r": (\{'agents'.*\})$", log.read_text(), re.M)
         if m:
             hosts.append(ast.literal_eval(m.group(1)))
     groups = pack(exp.agent_ids, per_process or exp.resolved.runtime.agents_per_process)
-    return {"M": M, "steps": steps, "processes": len(groups), "agents_per_process": max(len(g.agents) for g in groups),
+    cpu_total = usage["coordinator_cpu_s"] + usage["agent_processes_cpu_s"]
+    return {"M": M, "host_messages": host_messages, "clock": clock, "steps": steps, "processes": len(groups),
+            "cpu_us_per_agent_step": round(1e6 * cpu_total / (M * steps)),
+            "coordinator_cpu_us_per_agent_step": round(1e6 * usage["coordinator_cpu_s"] / (M * steps)),
+            "agents_per_process": max(len(g.agents) for g in groups), **usage,
             "startup_s": round(first[0] - t0, 2) if first else None,
             "coordinator_ready_s": round(ready.stat().st_mtime - w0, 2) if ready.exists() else None,
             "wall_s": round(wall, 1), "miss_rate": misses / total if total else None, "misses": misses,
@@ -97,15 +167,36 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--per-process", type=int, default=None, help="agents per host process (default: auto)")
     ap.add_argument("--no-baseline", action="store_true", help="skip M = 10, one process per agent")
+    ap.add_argument("--marginal", type=int, default=None, metavar="STEPS",
+                    help="also run each configuration with this few steps: the CPU per agent-step of the steps in "
+                         "between (start-up excluded) is reported as marginal_cpu_us_per_agent_step")
+    ap.add_argument("--clock", choices=["realtime", "lockstep"], default="realtime",
+                    help="lockstep: no deadlines; measures the CPU per agent-step, which load does not inflate")
+    ap.add_argument("--host-messages", choices=["off", "on", "both"], default="both",
+                    help="runtime.host_messages of the hosted runs (both: each M without, then with batches)")
     add_out_argument(ap)
     args = ap.parse_args()
     rows = []
     with tempfile.TemporaryDirectory(prefix="cmda-swarm-bench-") as tmp:
-        plan = ([] if args.no_baseline else [(10, 1)]) + [(M, args.per_process) for M in args.agents]
-        for M, per in plan:
-            print(f"swarm: M = {M}, {'auto' if per is None else per} agents per process, {args.steps} realtime steps",
-                  flush=True)
-            row = one(M, args.steps, per, Path(tmp))
+        hm = {"off": [False], "on": [True], "both": [False, True]}[args.host_messages]
+        plan = ([] if args.no_baseline else [(10, 1, False)]) + [(M, args.per_process, h) for M in args.agents
+                                                                 for h in hm]
+        for M, per, h in plan:
+            print(f"swarm: M = {M}, {'auto' if per is None else per} agents per process, {args.steps} {args.clock} "
+                  f"steps{', host batches' if h else ''}", flush=True)
+            row = one(M, args.steps, per, Path(tmp), h, args.clock)
+            if args.marginal is not None and args.marginal < args.steps:
+                short = one(M, args.marginal, per, Path(tmp) / "short", h, args.clock)
+                n = M * (args.steps - args.marginal)
+                for k, c in (("marginal_cpu_us_per_agent_step", None),
+                             ("marginal_coordinator_cpu_us_per_agent_step", "coordinator_cpu_s")):
+                    if c is None:
+                        d = (row["coordinator_cpu_s"] + row["agent_processes_cpu_s"]
+                             - short["coordinator_cpu_s"] - short["agent_processes_cpu_s"])
+                    else:
+                        d = row[c] - short[c]
+                    row[k] = round(1e6 * d / n)
+                row["short_run"] = {k: short[k] for k in ("steps", "coordinator_cpu_s", "agent_processes_cpu_s")}
             rows.append(row)
             print(f"  {row}", flush=True)
             write_result(args.out, "swarm", {"rows": rows, "partial": True})  # kept if a later M is stopped

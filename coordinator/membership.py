@@ -187,6 +187,7 @@ class Membership:
         return {"agents": agents, "solve_ms": percentiles(all_solve), "step_ms": percentiles(all_step),
                 "decode_errors": self.decode_errors, "rejected": dict(self.rejected), "failed": self.failed,
                 "incarnation": self.incarnation, "timed_out": self.timed_out, "ticks": self.tick_counters(),
+                "host_messages": self.hostwire_counters(),
                 "sessions": ({"impostor_attempts": self.sessions.impostor_attempts,
                               "unknown_sessions": self.sessions.unknown_sessions,
                               "bound": sorted(self.sessions.seen)}

@@ -46,11 +46,10 @@ time base (:meth:`cmda.node.clock.Clock.link_sender`) and, in real time, the obs
 from __future__ import annotations
 
 import math
-import queue
 import secrets
 import time
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -65,17 +64,16 @@ from cmda.wire.messages import AgentStatus, Envelope, Event, FinalAck, Observati
 from coordinator.batching import BATCH_MIN
 from coordinator.controller import controllers
 from coordinator.design import AgentDesign, design_all
+from coordinator.drivers import ALIVE, LINK, Drivers
 from coordinator.fallback import FallbackDesign
+from coordinator.hostwire import HostWire
 from coordinator.membership import Membership
 from coordinator.record import coordinator_arrays
 from coordinator.served import Served, Timeouts
-from coordinator.serving import INTERNAL, Request, Serving
+from coordinator.serving import Request, Serving
 
 ROLE = keys.COORDINATOR
-ALIVE = "__alive__/"  # inbox marker: an agent's liveliness token appeared (b"1") or disappeared (b"0")
-LINK = "__link__/"    # inbox marker: a remote session connected (b"1<zid> <identity>") or left (b"0...")
 SLACK_S = 1.0         # realtime: seconds of network delay and jitter allowed in an observation's step window
-HOUSEKEEPING_S = 0.05  # the process driver applies the membership timeouts (and streams the record) this often
 REPORT_WAIT_S = 2.0   # an agent met mid-run is joined from its report (AgentStatus, sent at least every second
 #                       while it is lost); only after this long without one from its current state
 
@@ -85,12 +83,13 @@ def new_incarnation() -> str:
     return secrets.token_hex(8)
 
 
-class CoordinatorNode(Membership, Serving, NodeBase):
+class CoordinatorNode(Membership, Serving, HostWire, Drivers, NodeBase):
     def __init__(self, exp: Experiment, transport: Transport, run_id: str, *, clock: Clock | None = None,
                  adapt: bool = True, designs: dict[str, AgentDesign] | None = None,
                  downlinks: dict[str, Any] | None = None, incarnation: str | None = None,
                  sessions: Mapping[str, str] | None = None, monotonic: Any = time.monotonic,
-                 record_dir: Path | None = None, batch_min: int = BATCH_MIN):
+                 record_dir: Path | None = None, batch_min: int = BATCH_MIN,
+                 hosts: Mapping[str, Sequence[str]] | None = None):
         super().__init__(run_id, ROLE, monotonic=monotonic)
         self.exp, self.tr, self.adapt = exp, transport, adapt
         self.incarnation = incarnation if incarnation is not None else new_incarnation()
@@ -101,6 +100,7 @@ class CoordinatorNode(Membership, Serving, NodeBase):
         self._init_serving(batch_min)
         self.shapes = {aid: validate.Shapes(d.agent.model.d, d.agent.model.m, d.agent.mpc.horizon)
                        for aid, d in self.designs.items()}
+        self._init_hostwire(hosts)  # hosts: host -> the agents its certificate names (None: insecure, any)
         self.downlinks: dict[str, LinkSender] = {}
         self._from_agents = 0  # messages enqueued from agents (observations, statuses, liveliness)
         for aid, link in (downlinks or {}).items():
@@ -152,6 +152,10 @@ class CoordinatorNode(Membership, Serving, NodeBase):
             return self._liveliness(keys.last_chunk(key), payload == b"1")
         if key.startswith(LINK):
             return self._session(key[len(LINK):], payload[1:].decode(errors="replace") or None, payload[:1] == b"1")
+        if self.is_batch_key(key):
+            for aid, obs in self.split_batch(key, payload):
+                self.safely(self.dispatch, aid, obs)
+            return
         got = self._decode(key, payload)
         if got is not None:
             self.dispatch(*got)
@@ -164,7 +168,11 @@ class CoordinatorNode(Membership, Serving, NodeBase):
         shapes = self.shapes[aid]
         bound = max(shapes.envelope_bytes(shapes.observation_bytes), shapes.status_bytes)
         msg = self.accept(payload, (Observation, Envelope, AgentStatus), sender=aid, max_bytes=bound)
-        return None if msg is None else (aid, msg)
+        if msg is None:
+            return None
+        if not isinstance(msg, AgentStatus):
+            self.came_alone(aid)
+        return aid, msg
 
     def dispatch(self, aid: str, msg: object) -> None:
         """A decoded message of agent ``aid``: checked against the scenario, then used."""
@@ -288,98 +296,6 @@ class CoordinatorNode(Membership, Serving, NodeBase):
         u_a = obs.u_a if self.adapt else np.zeros_like(obs.u_a)
         self._request(Request(aid, s, joined, step, obs.x, u_a, False, arrival, t_in,
                               self._deadline(step, obs.header.send_time)))
-
-    # ----------------------------------------------------------------- drivers
-
-    def poll(self) -> int:
-        """Handle what the inbox holds, without blocking; the number of messages handled."""
-        n = 0
-        while True:
-            try:
-                key, payload = self.inbox.get_nowait()
-            except queue.Empty:
-                return n
-            self.safely(self.handle, key, payload)
-            n += 1
-
-    def safely(self, fn: Any, *args: Any) -> None:
-        """``fn(*args)`` for one message: whatever it raises is a counted drop and an event, never the end of the
-        node (issue #21; the verdict reports any such error)."""
-        try:
-            fn(*args)
-        except Exception as exc:  # noqa: BLE001 - no input from the wire ends a node
-            self.reject(INTERNAL, f"{type(exc).__name__}: {str(exc)[:200]}", level="error")
-
-    def run(self, stop: Any = None, *, wake: float = 0.2) -> None:
-        """Serve until :attr:`done` (or ``stop`` is set, looked at every ``wake`` seconds).
-
-        Each turn takes everything waiting in the inbox: liveliness, session events, statuses and final
-        observations are handled in order; of each agent's observations only the newest is served (the
-        older ones are counted as ``superseded``): after a stall the coordinator answers where the agents
-        are now, not where they were."""
-        kept = 0.0
-        while not self.done and not (stop is not None and stop.is_set()):
-            try:
-                batch = [self.inbox.get(timeout=0.0 if self._backlog or self._unprepared else wake)]
-            except queue.Empty:
-                if self._backlog:
-                    batch = []  # joins waiting from the last turn
-                else:
-                    self.prepare_next()  # idle: the next agent's governor and MPC ahead of its join
-                    batch = None
-            if batch is not None:
-                while True:
-                    try:
-                        batch.append(self.inbox.get_nowait())
-                    except queue.Empty:
-                        break
-                self._turn(batch)
-            if self._monotonic() - kept >= HOUSEKEEPING_S:  # timeouts are seconds: not after every turn of M agents
-                self.housekeeping()
-                kept = self._monotonic()
-
-    def _turn(self, batch: list[tuple[str, bytes]]) -> None:
-        newest: dict[str, object] = {}
-        for key, payload in batch:
-            if key.startswith((ALIVE, LINK)):
-                self.safely(self.handle, key, payload)
-                continue
-            got = self._decode(key, payload)
-            if got is None:
-                continue
-            aid, msg = got
-            if isinstance(msg, AgentStatus) or (isinstance(msg, Observation) and msg.final):
-                if isinstance(msg, Observation):
-                    self._backlog.pop(aid, None)
-                if aid in newest and isinstance(msg, Observation):
-                    self.safely(self._use, aid, self.served[aid], newest.pop(aid))  # its step before the final
-                self.safely(self.dispatch, aid, msg)
-                continue
-            if not self._valid(aid, self.served[aid], msg):  # only what passes competes for "newest"
-                continue
-            old = newest.get(aid)
-            if old is not None:
-                if old.header.step > msg.header.step:  # type: ignore[attr-defined]
-                    old, msg = msg, old
-                self.served[aid].superseded += 1
-            newest[aid] = msg
-        self._collect = []  # one tick: every agent's newest observation, served together
-        self._join_spent = 0.0
-        waiting, self._backlog = self._backlog, {}
-        try:
-            for aid, (obs, arrival) in waiting.items():  # joins left over from the last turn, unless superseded
-                if aid in newest:
-                    continue
-                if self._join_spent > self.join_budget_s:
-                    self._backlog[aid] = (obs, arrival)  # still waiting (not handled again: O(M) a turn)
-                else:
-                    self.safely(self._on_observation, aid, self.served[aid], obs, arrival)
-            for aid, msg in newest.items():
-                self.safely(self._use, aid, self.served[aid], msg)
-        finally:
-            reqs, self._collect = self._collect, None
-        if reqs:
-            self.safely(self._serve_tick, reqs)
 
     # ----------------------------------------------------------------- outputs
 

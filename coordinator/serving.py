@@ -157,6 +157,7 @@ class Serving:
             except Exception as exc:  # noqa: BLE001 - no agent's failure ends the tick of the others
                 self.reject(INTERNAL, f"{type(exc).__name__}: {str(exc)[:200]}", level="error")
             r.s.cost_s = ewma(r.s.cost_s, share + self._wall() - t_out)
+        self.flush_hosts()
         self.ticks += 1
         tick_ms = (time.perf_counter() - t0) * 1e3
         self.tick_ms.append(tick_ms)
@@ -173,14 +174,15 @@ class Serving:
         s.u_m = res.u_plan[0]
         cmd = Command(self.header(step), self.incarnation, step, step, res.u_plan, res.x_plan, p.x_ref, p.u_ref,
                       res.ok, res.solve_ms, r.predicted)
-        data = codec.encode(cmd)
         link = self.downlinks.get(aid)
         if link is None:
-            k = self._k_cmd.get(aid)
-            if k is None:
-                k = self._k_cmd[aid] = keys.cmd(self.run_id, aid)
-            self.tr.publish(k, data)
+            if not self.queue_command(aid, cmd):  # its host's batch of this tick (coordinator/hostwire.py)
+                k = self._k_cmd.get(aid)
+                if k is None:
+                    k = self._k_cmd[aid] = keys.cmd(self.run_id, aid)
+                self.tr.publish(k, codec.encode(cmd))
         else:
+            data = codec.encode(cmd)
             at = self.clock.tick_at(step)  # lockstep: sent when the observation (or its virtual arrival) is in
             if link.send(data, step, at if r.arrival is None else max(at, r.arrival)):
                 from cmda.transport.emulated import link_telemetry

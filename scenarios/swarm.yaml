@@ -51,6 +51,9 @@ governor: {horizon: 100, Q: 1.0, R: 0.1}
 tightening: {mode: none}
 mpc: {horizon: 20, Q: 1.0, R: 0.1, Qf: lqr, beta: 1.0, terminal: equilibrium}   # paper: beta ||x_N - x_e||^2_Qf
 adaptation: {Gamma: 1.5, epsilon: 1.0}
+# Hosts of many agents send one observation batch per turn and get one command batch per coordinator tick
+# (docs/protocol.md, "Host batches"): 36 % less CPU per agent-step at M = 100 (benchmarks/swarm.py).
+runtime: {host_messages: true}
 agents:
   count: 1000                # M (cmda run/check --agents M)
   id_prefix: a               # a1 .. aM

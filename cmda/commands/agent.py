@@ -99,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
                                adapt=not args.no_adapt, steps=args.steps, uplinks=uplinks,
                                state_file=(Path(args.state_dir) / f"host-{args.host or ids[0]}.npz"
                                            if args.state_dir else None),
-                               record_dir=record_dir)
+                               record_dir=record_dir, host=args.host or ids[0])
             nodes = driver.nodes
         try:
             back = driver.resume() if len(ids) > 1 else [n for n in nodes if n.resume()]

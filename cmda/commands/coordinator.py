@@ -46,19 +46,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _size_limits(exp) -> dict[str, int]:
     """Per-key payload bounds for the router: an observation (in its envelope) and a telemetry message."""
+    from cmda.wire.batches import MAX_BATCH, observation_batch_bytes
     from cmda.wire.validate import Shapes
 
-    obs = max(max(Shapes.envelope_bytes(s.observation_bytes), s.status_bytes)
-              for s in (Shapes(a.model.d, a.model.m, a.mpc.horizon) for a in exp.agents))
-    return {"obs/*": obs, "tel/**": TELEMETRY_BYTES}
+    shapes = [Shapes(a.model.d, a.model.m, a.mpc.horizon) for a in exp.agents]
+    obs = max(max(Shapes.envelope_bytes(s.observation_bytes), s.status_bytes) for s in shapes)
+    big = Shapes(max(s.d for s in shapes), max(s.m for s in shapes), max(s.horizon for s in shapes))
+    return {"obs/*": obs, "obsb/*": observation_batch_bytes(MAX_BATCH, big), "tel/**": TELEMETRY_BYTES}
 
 
 def _open(args: argparse.Namespace, exp, rid: str):
-    """The coordinator's session: a mutual-TLS router with the run's ACL (``--tls``), or plain peers."""
+    """The coordinator's session: a mutual-TLS router with the run's ACL (``--tls``), or plain peers; the
+    expected sessions and the hosts' agents (host -> the agents its certificate names; None: insecure)."""
     if not args.tls:
         # by hand, the coordinator listens on tcp/127.0.0.1:7447 unless told where (or given a config)
-        return open_zenoh("coordinator", args, lease_s=exp.runtime.lease,
-                          listen_default=None if (args.connect or args.zenoh_config) else [DEFAULT_ENDPOINT]), None
+        tr = open_zenoh("coordinator", args, lease_s=exp.runtime.lease,
+                        listen_default=None if (args.connect or args.zenoh_config) else [DEFAULT_ENDPOINT])
+        return tr, None, None
     from cmda.transport import security
 
     if args.connect:
@@ -75,7 +79,8 @@ def _open(args: argparse.Namespace, exp, rid: str):
                      what=security.COORDINATOR)
     print(f"coordinator: mutual TLS on {', '.join(listen)} with the access-control list of run {rid} "
           f"(certificates {rc.dir})", flush=True)
-    return tr, security.identities_from_certs(rc, agents).expected()
+    ids = security.identities_from_certs(rc, agents)
+    return tr, ids.expected(), {h: hosted for h, (_, _, hosted) in ids.hosts.items()}
 
 
 PREPARE_ALL = 20          # fleets up to this size are prepared whole before serving
@@ -95,14 +100,15 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CliError(str(exc)) from None
     stop = stop_event()
-    tr, sessions = _open(args, exp, rid)
+    tr, sessions, hosts = _open(args, exp, rid)
     try:
         try:
             downlinks = coordinator_downlinks(exp, args.replay_links)
         except FileNotFoundError as exc:
             raise CliError(str(exc)) from None
         node = CoordinatorNode(exp, tr, rid, clock=clock, adapt=not args.no_adapt, downlinks=downlinks,
-                               sessions=sessions, record_dir=Path(args.record_dir) if args.record_dir else None)
+                               sessions=sessions, record_dir=Path(args.record_dir) if args.record_dir else None,
+                               hosts=hosts)
         print(f"coordinator: run {rid}, serving {[a.id for a in exp.agents]} (incarnation {node.incarnation})"
               + (", resuming: controllers are rebuilt from the agents' reports" if args.resume else ""), flush=True)
         if not args.resume:  # the governors and MPCs before the agents start: a first command never waits for them

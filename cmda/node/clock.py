@@ -18,6 +18,7 @@ that matches its time base (``link_sender``):
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Callable, Protocol
 
@@ -121,12 +122,21 @@ class RealtimeClock:
         self.period, self.deadline_frac = period, deadline_frac
         self._monotonic, self._sleep = monotonic, sleep
         self.t0 = monotonic()
+        self.origin: float | None = None  # align(): ticks on the grid origin + k * period
 
     def now(self) -> float:
         return self._monotonic()
 
+    def align(self, origin: float) -> None:
+        """Tick on the grid ``origin + k * period`` from the next :meth:`start` on (an agent host's agents then
+        tick together: one observation batch per tick, agent/host.py); a start waits for the next grid point."""
+        self.origin = float(origin)
+
     def start(self, step: int) -> None:
-        self.t0 = self._monotonic() - self.period * step
+        t0 = self._monotonic() - self.period * step
+        if self.origin is not None:  # the next grid point (less than one period later)
+            t0 = self.origin + math.ceil((t0 - self.origin) / self.period - 1e-9) * self.period
+        self.t0 = t0
 
     def tick_at(self, step: int) -> float:
         return self.t0 + step * self.period

@@ -309,6 +309,9 @@ class RuntimeCfg(_Strict):
     agents_per_process: Annotated[int, Field(ge=1, le=MAX_GENERATED_AGENTS)] | Literal["auto"] = Field(
         "auto", description="cmda run over Zenoh: agents hosted per agent process (one Zenoh session each); "
                             "auto: one per process up to 16 agents, else 4 processes (cmda.harness.packing)")
+    host_messages: bool = Field(False, description="a host of many agents sends their observations in one "
+                                "ObservationBatch per turn and gets one CommandBatch per coordinator tick "
+                                "(docs/protocol.md, host batches); false: one message per agent")
 
     @model_validator(mode="after")
     def _consistent(self) -> "RuntimeCfg":

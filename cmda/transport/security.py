@@ -232,13 +232,18 @@ def build_acl(run: str, ids: Identities) -> dict[str, Any]:
 
     coordinator_token = _k(run, "alive", COORDINATOR, "*")
 
-    def speaks_for(agents: Sequence[str]) -> list[tuple[str, Sequence[str], str, Sequence[str]]]:  # 1: an agent
+    Spec = list[tuple[str, Sequence[str], str, Sequence[str]]]
+
+    def speaks_for(agents: Sequence[str], host: str | None = None) -> Spec:
+        # an agent, or a host of several (which also has its batches: obsb/<host> out, cmdb/<host> in)
+        batch_out, batch_in = ([_k(run, "obsb", host)], [_k(run, "cmdb", host)]) if host else ([], [])
         return [
             ("put", ["put"], "ingress", [k for a in agents for k in (
                 _k(run, "obs", a), _k(run, "tel", "agent", a), _k(run, "tel", "agent_info", a),
-                _k(run, "tel", "event", a), _k(run, "tel", "link", f"{a}-up"), _k(run, "tel", "status", a))]),
-            ("sub", ["declare_subscriber"], "ingress", [_k(run, "cmd", a) for a in agents]),
-            ("rx", ["put"], "egress", [_k(run, "cmd", a) for a in agents]),
+                _k(run, "tel", "event", a), _k(run, "tel", "link", f"{a}-up"), _k(run, "tel", "status", a))]
+             + batch_out),
+            ("sub", ["declare_subscriber"], "ingress", [_k(run, "cmd", a) for a in agents] + batch_in),
+            ("rx", ["put"], "egress", [_k(run, "cmd", a) for a in agents] + batch_in),
             ("token", ["liveliness_token"], "ingress", [_k(run, "alive", "agent", a) for a in agents]),
             ("watch", ["declare_liveliness_subscriber", "liveliness_query"], "ingress", [coordinator_token]),
             ("watch_rx", ["liveliness_token"], "egress", [coordinator_token]),
@@ -250,7 +255,7 @@ def build_acl(run: str, ids: Identities) -> dict[str, Any]:
         grant(f"agent_{a}", cn, zid, speaks_for([a]))
     for h in sorted(ids.hosts):
         cn, zid, hosted = ids.hosts[h]
-        grant(f"host_{h}", cn, zid, speaks_for(hosted))
+        grant(f"host_{h}", cn, zid, speaks_for(hosted, h))
     for o in sorted(ids.observers):
         cn, zid = ids.observers[o]
         grant(f"observer_{o}", cn, zid, [

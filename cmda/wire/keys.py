@@ -34,6 +34,20 @@ def cmd(run: str, agent: str) -> str:
     return f"{ROOT}/{_check(run, 'run id')}/cmd/{_check(agent, 'agent id')}"
 
 
+def obs_batch(run: str, host: str) -> str:
+    """A host's observation batches (``runtime.host_messages``): ``cmda/<run>/obsb/<host>``."""
+    return f"{ROOT}/{_check(run, 'run id')}/obsb/{_check(host, 'host name')}"
+
+
+def cmd_batch(run: str, host: str) -> str:
+    """The coordinator's command batches to a host: ``cmda/<run>/cmdb/<host>``."""
+    return f"{ROOT}/{_check(run, 'run id')}/cmdb/{_check(host, 'host name')}"
+
+
+def all_obs_batches(run: str) -> str:
+    return f"{ROOT}/{_check(run, 'run id')}/obsb/*"
+
+
 def telemetry(run: str, kind: str, sender: str) -> str:
     return f"{ROOT}/{_check(run, 'run id')}/tel/{kind}/{_check(sender, 'sender')}"
 

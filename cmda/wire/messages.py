@@ -269,7 +269,90 @@ class FinalAck:
     incarnation: str
 
 
+@dataclass(frozen=True)
+class ObservationBatch:
+    """Host -> coordinator (``obsb/<host>``, issue #22): the observations of several agents of one host in one
+    message, one column per :class:`Observation` field (``agents`` their ids joined by ``,``; ``seqs``,
+    ``steps`` and ``send_times`` each agent's own header; ``final`` 0/1). :meth:`rows` gives each agent's
+    :class:`Observation` exactly as it would have sent it alone. All agents of one batch share ``d`` and ``m``.
+    An option of protocol v2 (``runtime.host_messages``): a coordinator that does not know the type drops it."""
+
+    TYPE_ID: ClassVar[int] = 14
+    header: Header                 # sender: the host's name
+    agents: str
+    seqs: np.ndarray               # (k,)
+    steps: np.ndarray              # (k,)
+    send_times: np.ndarray         # (k,)
+    x: np.ndarray                  # (k, d)
+    u_a: np.ndarray                # (k, m)
+    applied_plan_id: np.ndarray    # (k,)
+    applied_index: np.ndarray      # (k,)
+    applied_u_m: np.ndarray        # (k, m)
+    applied_source: np.ndarray     # (k,)
+    final: np.ndarray              # (k,) 0/1
+
+    @staticmethod
+    def of(header: Header, observations: "list[Observation]") -> "ObservationBatch":
+        o = observations
+        col = lambda f: np.array([f(v) for v in o], float)  # noqa: E731
+        return ObservationBatch(header, ",".join(v.header.sender for v in o), col(lambda v: v.header.seq),
+                                col(lambda v: v.header.step), col(lambda v: v.header.send_time),
+                                np.stack([v.x for v in o]), np.stack([v.u_a for v in o]),
+                                col(lambda v: v.applied_plan_id), col(lambda v: v.applied_index),
+                                np.stack([v.applied_u_m for v in o]), col(lambda v: v.applied_source),
+                                col(lambda v: v.final))
+
+    def rows(self) -> "tuple[Observation, ...]":
+        h = self.header
+        ids = self.agents.split(",") if self.agents else []
+        return tuple(Observation(Header(h.version, h.run_id, a, int(self.seqs[i]), int(self.steps[i]),
+                                        float(self.send_times[i])), self.x[i], self.u_a[i],
+                                 int(self.applied_plan_id[i]), int(self.applied_index[i]), self.applied_u_m[i],
+                                 int(self.applied_source[i]), bool(self.final[i]))
+                     for i, a in enumerate(ids))
+
+
+@dataclass(frozen=True)
+class CommandBatch:
+    """Coordinator -> host (``cmdb/<host>``, issue #22): the commands of one tick for several agents of one
+    host, one column per :class:`Command` field (``header.step`` the largest start step). :meth:`rows` gives
+    each agent's :class:`Command` as it would have been sent alone (its header's step: its start step)."""
+
+    TYPE_ID: ClassVar[int] = 15
+    header: Header
+    incarnation: str
+    agents: str
+    plan_ids: np.ndarray     # (k,)
+    start_steps: np.ndarray  # (k,)
+    u_plan: np.ndarray       # (k, N, m)
+    x_plan: np.ndarray       # (k, N+1, d)
+    x_ref: np.ndarray        # (k, d)
+    u_ref: np.ndarray        # (k, m)
+    ok: np.ndarray           # (k,) 0/1
+    solve_ms: np.ndarray     # (k,)
+    predicted: np.ndarray    # (k,) 0/1
+
+    @staticmethod
+    def of(header: Header, incarnation: str, agents: "list[str]", commands: "list[Command]") -> "CommandBatch":
+        c = commands
+        col = lambda f: np.array([f(v) for v in c], float)  # noqa: E731
+        return CommandBatch(header, incarnation, ",".join(agents), col(lambda v: v.plan_id),
+                            col(lambda v: v.start_step), np.stack([v.u_plan for v in c]),
+                            np.stack([v.x_plan for v in c]), np.stack([v.x_ref for v in c]),
+                            np.stack([v.u_ref for v in c]), col(lambda v: v.ok), col(lambda v: v.solve_ms),
+                            col(lambda v: v.predicted))
+
+    def rows(self) -> "tuple[tuple[str, Command], ...]":
+        h = self.header
+        ids = self.agents.split(",") if self.agents else []
+        return tuple((a, Command(Header(h.version, h.run_id, h.sender, h.seq, int(self.start_steps[i]), h.send_time),
+                                 self.incarnation, int(self.plan_ids[i]), int(self.start_steps[i]), self.u_plan[i],
+                                 self.x_plan[i], self.x_ref[i], self.u_ref[i], bool(self.ok[i]),
+                                 float(self.solve_ms[i]), bool(self.predicted[i])))
+                     for i, a in enumerate(ids))
+
+
 MESSAGE_TYPES: tuple[type, ...] = (Observation, Command, AgentTelemetry, AgentInfo, DesignInfo,
                                    CoordinatorTelemetry, LinkTelemetry, Event, Envelope, FallbackLaw, AgentStatus,
-                                   FinalAck, CoordinatorTick)
+                                   FinalAck, CoordinatorTick, ObservationBatch, CommandBatch)
 

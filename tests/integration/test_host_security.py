@@ -5,8 +5,10 @@ process, its agents written into its certificate, the coordinator's ACL giving i
 The real host h2 runs a3 and a4 (``cmda agent --id a3,a4 --host h2 --tls``). A rogue session holding
 host h1's certificate, key and session id -- a legitimate identity of the run -- floods forged
 observations of a3 and a4, forged commands (with the real incarnation) and telemetry for them, and
-subscribes to the whole run. Its puts on its own agents' keys arrive (positive control: the identity
-is bound and authorised); everything it sends about a3 and a4 is dropped at the router, it receives
+subscribes to the whole run; the run uses host batches (``runtime.host_messages``), and the rogue also
+forges those: on h2's batch key, on its own (with a3 in it) and a command batch to h2. Its puts on its own
+agents' keys arrive (positive control: the identity is bound and authorised); everything it sends about
+a3 and a4 is dropped at the router, or by the coordinator (a3's row in h1's own batch), it receives
 none of a3's commands, nothing forged reaches the coordinator or the host, and a3's and a4's
 trajectories equal the in-process run's.
 """
@@ -47,13 +49,25 @@ def _forged(run: str, inc: str) -> list[list[str]]:
         out.append([keys.telemetry(run, "agent", a), b"FORGED".hex()])
         out.append([keys.telemetry(run, "status", a), b"FORGED".hex()])
     out.append([keys.telemetry(run, "agent", "a1"), b"FORGED".hex()])  # its own agent's key: allowed (control)
+    # host batches (runtime.host_messages): a3's observation in h2's batch key (the ACL: only h2 may put there),
+    # in its own batch key (allowed: the coordinator drops the row, h1's certificate does not name a3), and
+    # a command batch to h2 (only the coordinator may put command batches)
+    rows = [msg.Observation(_hdr(run, "a3", t, 10**6 + t), np.array([14.0, -7.0]), np.zeros(1), -1, -1, np.zeros(1),
+                            0, False) for t in (1, 2)]
+    for h in ("h1", "h2"):
+        ob = msg.ObservationBatch.of(_hdr(run, h, 1, 10**6), rows[:1] if h == "h1" else rows)
+        out.append([keys.obs_batch(run, h), codec.encode(ob).hex()])
+    cb = msg.CommandBatch.of(_hdr(run, keys.COORDINATOR, 1, 10**6), inc, ["a4"], [msg.Command(
+        _hdr(run, keys.COORDINATOR, 1, 10**6), inc, 10**6, 1, np.full((20, 1), 59.0), np.zeros((21, 2)), np.zeros(2),
+        np.zeros(1), True, 0.1, False)])
+    out.append([keys.cmd_batch(run, "h2"), codec.encode(cb).hex()])
     return out
 
 
 @pytest.mark.timeout(300)
 def test_a_host_cannot_speak_for_an_agent_it_does_not_host(spawn, tmp_path, run_id, zsession):
     exp = cmda.load(ROOT / "scenarios" / "swarm.yaml").replace(agents={"count": 4},
-                                                                runtime={"join_timeout": 5.0})
+                                                                runtime={"join_timeout": 5.0, "host_messages": True})
     scen = tmp_path / "swarm4.yaml"
     scen.write_text(exp.to_yaml())
     certs = tmp_path / "certs"
@@ -100,8 +114,15 @@ def test_a_host_cannot_speak_for_an_agent_it_does_not_host(spawn, tmp_path, run_
     # nothing it said about a3 or a4 reached anyone
     assert not [k for k in forged_seen if k.endswith(("/a3", "/a4"))], forged_seen
     assert got["received"].get(keys.cmd(run_id, "a3"), 0) == 0, got["received"]  # it reads none of a3's commands
+    # nor h2's command batches: what it gets on cmdb/h2 is its own forgery (a session receives its own puts),
+    # put once per round of its list after a3's forged status, which it gets no more often
+    rx = got["received"]
+    assert 0 < rx.get(keys.cmd_batch(run_id, "h2"), 0) <= rx.get(keys.telemetry(run_id, "status", "a3"), 0), rx
     meta = node_records(rec, scen)
-    assert meta["coordinator"]["rejected"] == {}, meta["coordinator"]["rejected"]
+    # the one forgery the ACL lets through (a3's row in h1's own batch key) is dropped by the coordinator
+    rejected = meta["coordinator"]["rejected"]
+    assert set(rejected) == {"not-hosted"} and rejected["not-hosted"] > 0, rejected
+    assert meta["coordinator"]["host_messages"]["batches_in"] > 0  # h2's own batches came in
     assert meta["agent-a3"]["rejected"] == {} and meta["agent-a4"]["rejected"] == {}
     assert {"host-h1", "host-h2"} <= set(meta["coordinator"]["sessions"]["bound"])
     assert "host-h2 connected" in coord.stdout()

@@ -110,3 +110,26 @@ def test_realtime_sender_publishes_the_payload_when_it_is_due():
     finally:
         snd.finish(0.0)
     assert not snd._thread.is_alive()
+
+
+def test_an_aligned_realtime_clock_ticks_on_its_grid_from_the_next_start():
+    """A host's agents tick together (agent/host.py with runtime.host_messages): each start waits for the next
+    point of the grid origin + k * period, less than one period, whenever its join was answered."""
+    from cmda.node.clock import RealtimeClock
+
+    now = [100.0]
+    ticks = []
+    for joined_at in (100.013, 100.049, 100.05, 100.2):
+        c = RealtimeClock(0.05, 0.5, monotonic=lambda: now[0])
+        c.align(99.99)
+        now[0] = joined_at
+        c.start(1)  # the join's answer: step 1 is due now, or (aligned) at the next grid point
+        t1 = c.tick_at(1)
+        assert joined_at - 1e-9 <= t1 < joined_at + 0.05
+        k = (t1 - 99.99) / 0.05
+        assert abs(k - round(k)) < 1e-6, (joined_at, t1)
+        ticks.append(round(k))
+    assert ticks == [1, 2, 2, 5]  # 100.013 -> 100.04, 100.049 and 100.05 -> 100.09, 100.2 -> 100.24
+    unaligned = RealtimeClock(0.05, 0.5, monotonic=lambda: 100.013)
+    unaligned.start(1)
+    assert unaligned.tick_at(1) == 100.013  # without align: step 1 now (as before)

@@ -29,8 +29,13 @@ def test_the_acl_gives_a_host_exactly_its_agents_keys(tmp_path):
     put = set(rules["host_h1_put"]["key_exprs"])
     assert {"cmda/run/obs/a1", "cmda/run/obs/a2", "cmda/run/tel/status/a2", "cmda/run/tel/link/a1-up"} <= put
     assert not [k for k in put if k.endswith(("/a3", "a3-up"))]
-    assert set(rules["host_h1_rx"]["key_exprs"]) == {"cmda/run/cmd/a1", "cmda/run/cmd/a2"}
-    assert set(rules["host_h2_rx"]["key_exprs"]) == {"cmda/run/cmd/a3"}
+    # and its own batch keys (runtime.host_messages): out obsb/h1, in cmdb/h1, none of h2's
+    assert "cmda/run/obsb/h1" in put and not [k for k in put if "/obsb/" in k and k != "cmda/run/obsb/h1"]
+    assert set(rules["host_h1_rx"]["key_exprs"]) == {"cmda/run/cmd/a1", "cmda/run/cmd/a2", "cmda/run/cmdb/h1"}
+    assert set(rules["host_h1_sub"]["key_exprs"]) == {"cmda/run/cmd/a1", "cmda/run/cmd/a2", "cmda/run/cmdb/h1"}
+    assert set(rules["host_h2_rx"]["key_exprs"]) == {"cmda/run/cmd/a3", "cmda/run/cmdb/h2"}
+    assert not [k for r in rules.values() if r["id"].startswith("agent_") for k in r["key_exprs"] if "/cmdb/" in k
+                or "/obsb/" in k]  # an agent alone has no batch keys
     subj = {s["id"]: s for s in acl["subjects"]}
     assert subj["s_host_h1"]["cert_common_names"] == ["host-h1"]
 

@@ -77,6 +77,11 @@ EXAMPLES += [
     msg.FinalAck(hdr(), "0123456789abcdef"),
     msg.CoordinatorTick(hdr(), "a1,a2,a3", np.array([4.0, 5.0, 4.0]), np.array([0.1, 0.2, float("nan")]),
                         np.ones(3), np.array([1.0, 0.0, 1.0]), np.zeros(3), np.array([0.0, 1.0, 2.0]), 3, 0.7, 1, 2, 5),
+    msg.ObservationBatch(hdr(), "a1,a2", np.array([5.0, 6.0]), np.array([3.0, 4.0]), np.array([1.25, 1.5]),
+                         np.ones((2, 2)), np.ones((2, 1)), np.array([4.0, -1.0]), np.array([1.0, -1.0]),
+                         np.zeros((2, 1)), np.array([1.0, -1.0]), np.array([0.0, 1.0])),
+    msg.CommandBatch(hdr(), "0123456789abcdef", "a1", np.array([3.0]), np.array([3.0]), np.ones((1, 2, 1)),
+                     np.ones((1, 3, 2)), np.zeros((1, 2)), np.zeros((1, 1)), np.ones(1), np.ones(1), np.zeros(1)),
 ]
 
 

@@ -40,6 +40,14 @@ BUILD = {
     "CoordinatorTick": lambda h: m.CoordinatorTick(h, "a1,a2", np.array([3.0, 4.0]), np.array([0.5, 0.25]),
                                                    np.array([0.75, 1.0]), np.array([1.0, 0.0]), np.array([0.0, 1.0]),
                                                    np.array([0.0, 2.0]), 2, 1.5, 1, 0, 1),
+    "ObservationBatch": lambda h: m.ObservationBatch(
+        h, "a1,a2", np.array([5.0, 6.0]), np.array([3.0, 4.0]), np.array([1.25, 1.5]),
+        np.array([[1.0, -2.0], [0.5, 0.0]]), np.array([[0.5], [0.25]]), np.array([4.0, -1.0]), np.array([1.0, -1.0]),
+        np.array([[0.25], [0.0]]), np.array([1.0, -1.0]), np.array([0.0, 1.0])),
+    "CommandBatch": lambda h: m.CommandBatch(
+        h, "00112233aabbccdd", "a1,a2", np.array([3.0, 4.0]), np.array([3.0, 4.0]),
+        np.array([[[1.0], [2.0]], [[0.5], [0.0]]]), np.arange(12.0).reshape(2, 3, 2), np.zeros((2, 2)),
+        np.zeros((2, 1)), np.array([1.0, 0.0]), np.array([1.25, 0.5]), np.array([0.0, 1.0])),
 }
 
 GOLDEN = {
@@ -114,6 +122,25 @@ GOLDEN = {
         "000000000000000000f03f0102000000000000000000000000000000000000400200000000000000000000000000f83f"
         "010000000000000000000000000000000100000000000000"
     ),
+    "ObservationBatch": (
+        "434d0e0200000000000000020072310200613107000000000000000300000000000000000000000000f83f050061312c"
+        "613201020000000000000000001440000000000000184001020000000000000000000840000000000000104001020000"
+        "00000000000000f43f000000000000f83f020200000002000000000000000000f03f00000000000000c0000000000000"
+        "e03f0000000000000000020200000001000000000000000000e03f000000000000d03f01020000000000000000001040"
+        "000000000000f0bf0102000000000000000000f03f000000000000f0bf020200000001000000000000000000d03f0000"
+        "0000000000000102000000000000000000f03f000000000000f0bf01020000000000000000000000000000000000f03f"
+    ),
+    "CommandBatch": (
+        "434d0f0200000000000000020072310200613107000000000000000300000000000000000000000000f83f1000303031"
+        "31323233336161626263636464050061312c613201020000000000000000000840000000000000104001020000000000"
+        "000000000840000000000000104003020000000200000001000000000000000000f03f00000000000000400000000000"
+        "00e03f0000000000000000030200000003000000020000000000000000000000000000000000f03f0000000000000040"
+        "00000000000008400000000000001040000000000000144000000000000018400000000000001c400000000000002040"
+        "000000000000224000000000000024400000000000002640020200000002000000000000000000000000000000000000"
+        "000000000000000000000000000000000002020000000100000000000000000000000000000000000000010200000000"
+        "0000000000f03f00000000000000000102000000000000000000f43f000000000000e03f010200000000000000000000"
+        "00000000000000f03f"
+    ),
 }
 
 
@@ -143,3 +170,29 @@ def test_a_coordinator_tick_gives_each_agents_coordinator_telemetry():
     empty = m.CoordinatorTick(HEADER, "", *(np.zeros(0),) * 6, 0, 0.1, 3, 0, 1)
     assert empty.rows() == ()
 
+
+
+def test_a_host_batch_gives_each_agent_the_message_it_sends_or_gets_alone():
+    obs = [m.Observation(m.Header(2, "r1", a, seq, step, t), np.array([x, -x]), np.array([x / 2]), pid, idx,
+                         np.array([0.25 * x]), src, fin)
+           for a, seq, step, t, x, pid, idx, src, fin in (("a1", 5, 3, 1.25, 1.0, 4, 1, 1, False),
+                                                          ("b2", 9, 40, 2.5, -3.0, -1, -1, -1, True))]
+    batch = m.ObservationBatch.of(m.Header(2, "r1", "h1", 1, 40, 3.0), obs)
+    back = codec.decode(codec.encode(batch)).rows()
+    for a, b in zip(back, obs):
+        assert a.header == b.header and a.final == b.final and a.applied_source == b.applied_source
+        assert a.applied_plan_id == b.applied_plan_id and a.applied_index == b.applied_index
+        for f in ("x", "u_a", "applied_u_m"):
+            np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+    cmds = [BUILD["Command"](m.Header(2, "r1", "coordinator", 7, s, 1.5)) for s in (3, 3)]
+    cmds[1] = m.Command(cmds[1].header, cmds[1].incarnation, 8, 5, cmds[1].u_plan * 2, cmds[1].x_plan, cmds[1].x_ref,
+                        cmds[1].u_ref, False, 0.5, True)
+    cb = m.CommandBatch.of(m.Header(2, "r1", "coordinator", 7, 5, 1.5), cmds[0].incarnation, ["a1", "a2"], cmds)
+    rows = codec.decode(codec.encode(cb)).rows()
+    assert [a for a, _ in rows] == ["a1", "a2"]
+    for (_, a), b in zip(rows, cmds):
+        assert (a.plan_id, a.start_step, a.ok, a.predicted, a.solve_ms, a.incarnation) == (
+            b.plan_id, b.start_step, b.ok, b.predicted, b.solve_ms, b.incarnation)
+        assert a.header.step == b.start_step and a.header.sender == "coordinator"
+        np.testing.assert_array_equal(a.u_plan, b.u_plan)
+        np.testing.assert_array_equal(a.x_plan, b.x_plan)
