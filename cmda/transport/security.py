@@ -31,9 +31,21 @@ import hashlib
 import os
 import re
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+# who is connected (the router's sessions against the expected identities): re-exported from here
+from cmda.transport.sessions import (  # noqa: F401
+    BOUND,
+    IMPOSTOR,
+    UNKNOWN,
+    SessionEvent,
+    Sessions,
+    bound_identities,
+    classify,
+    on_link,
+)
 
 ROOT = "cmda"
 COORDINATOR = "coordinator"          # the coordinator's identity (certificate CN)
@@ -45,7 +57,6 @@ MAX_MESSAGE_BYTES = 1 << 20          # largest Zenoh message any secured node ac
 DEFAULT_PORT = 7447
 _ID = re.compile(r"[A-Za-z0-9_\-]{1,64}")
 
-BOUND, IMPOSTOR, UNKNOWN = "bound", "impostor", "unknown"
 
 
 def check_id(part: str, what: str) -> str:
@@ -337,69 +348,3 @@ def client_settings(ca: Path, node: NodeFiles, connect: Sequence[str], *, open_t
               "transport/link/tls/connect_certificate": str(node.cert),
               **key})
     return d
-
-
-# --------------------------------------------------------------------------- who is connected
-
-
-@dataclass(frozen=True)
-class SessionEvent:
-    kind: str              # BOUND | IMPOSTOR | UNKNOWN
-    up: bool
-    zid: str
-    identity: str | None
-    text: str
-    level: str             # info | warn
-
-
-@dataclass(frozen=True)
-class Sessions:
-    """The remote sessions a router sees, classified against the identities it expects."""
-
-    expected: Mapping[str, str]                                            # identity (CN) -> bound zid
-    connected: Mapping[str, tuple[str | None, str]] = field(default_factory=dict)  # zid -> (CN, kind)
-    impostor_attempts: int = 0
-    unknown_sessions: int = 0
-    seen: frozenset[str] = frozenset()                                     # identities that connected bound
-
-
-def classify(expected: Mapping[str, str], zid: str, identity: str | None) -> str:
-    if identity is None or identity not in expected:
-        return UNKNOWN
-    return BOUND if expected[identity] == zid else IMPOSTOR
-
-
-def on_link(s: Sessions, zid: str, identity: str | None, up: bool) -> tuple[Sessions, SessionEvent | None]:
-    """One link event of the router (one link per session: ``transport/unicast/max_links`` 1)."""
-    zid = zid.lower()
-    if up:
-        if zid in s.connected:
-            return s, None
-        kind = classify(s.expected, zid, identity)
-        s2 = replace(s, connected={**s.connected, zid: (identity, kind)},
-                     impostor_attempts=s.impostor_attempts + (kind == IMPOSTOR),
-                     unknown_sessions=s.unknown_sessions + (kind == UNKNOWN),
-                     seen=s.seen | {identity} if kind == BOUND and identity is not None else s.seen)
-        if kind == BOUND:
-            return s2, SessionEvent(kind, True, zid, identity, f"{identity} connected (session {zid})", "info")
-        if kind == IMPOSTOR:
-            return s2, SessionEvent(kind, True, zid, identity,
-                                    f"a second session presents {identity}'s certificate (session {zid}, not the "
-                                    f"bound {s.expected[identity]}): it matches no ACL subject and can do "
-                                    f"nothing. Either {identity}'s private key has been copied, or a client sets "
-                                    f"its session id otherwise than docs/protocol.md says (the first 32 hex digits "
-                                    f"of SHA-256 of its certificate's DER, a leading 0 replaced by 1)", "warn")
-        return s2, SessionEvent(kind, True, zid, identity, f"a session with no identity of this run connected "
-                                                           f"(session {zid}, certificate {identity!r}): denied all",
-                                "warn")
-    if zid not in s.connected:
-        return s, None
-    ident, kind = s.connected[zid]
-    conn = {k: v for k, v in s.connected.items() if k != zid}
-    return replace(s, connected=conn), SessionEvent(kind, False, zid, ident,
-                                                    f"{ident or 'a session of no identity'} disconnected "
-                                                    f"(session {zid})", "info" if kind == BOUND else "warn")
-
-
-def bound_identities(s: Sessions) -> set[str]:
-    return {c for c, k in s.connected.values() if k == BOUND and c is not None}
