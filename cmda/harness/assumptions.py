@@ -145,4 +145,6 @@ def format_rows(rows: list[Row]) -> str:
 
 
 def runnable(rows: list[Row]) -> bool:
-    return all(r.holds for r in rows if r.name == "governor feasible")
+    # a coupled group's QP that is infeasible from x0 (cmda.harness.coupling_check) is not runnable either
+    return all(r.holds for r in rows if r.name == "governor feasible") and \
+        all(r.holds is not False for r in rows if r.name == "coupled QP feasible from x0")

@@ -79,4 +79,11 @@ def check(exp) -> list:
     except Exception as exc:  # noqa: BLE001 - a solver error in the report: one line naming it
         raise BuildError(f"{exp.source}: assumption report: {type(exc).__name__}: {exc}") from None
     build(exp, ds, refs)  # what cmda run builds at each join: check and run agree on what runs
+    if exp.couplings:
+        from cmda.harness.coupling_check import coupling_rows
+
+        try:
+            rows = rows + coupling_rows(exp, ds, refs)  # each coupling's tightening and feasibility (issue #27)
+        except Exception as exc:  # noqa: BLE001 - a coupled QP that cannot be built: one line
+            raise BuildError(f"{exp.source}: couplings: {type(exc).__name__}: {exc}") from None
     return rows

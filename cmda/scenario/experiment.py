@@ -185,6 +185,28 @@ class AgentSpec:
 
 
 @dataclass(frozen=True, eq=False)
+class Coupling:
+    """A coupling between agents (issue #27), resolved: ``kind`` is ``input_budget`` (``total``),
+    ``separation`` (``C``, ``d_min``, ``pairs``) or ``formation`` / ``consensus`` (``C``, ``weight``,
+    ``offsets`` per agent, ``pairs``). ``agents``: the ids it couples, in scenario order; ``pairs``:
+    index pairs into ``agents``. Solved by coordinator.coupling."""
+
+    name: str
+    kind: str
+    agents: tuple[str, ...]
+    total: float = 0.0
+    C: np.ndarray | None = None
+    d_min: float = 0.0
+    weight: float = 0.0
+    offsets: np.ndarray | None = None  # (len(agents), p)
+    pairs: tuple[tuple[int, int], ...] = ()
+
+    @property
+    def is_constraint(self) -> bool:
+        return self.kind in ("input_budget", "separation")
+
+
+@dataclass(frozen=True, eq=False)
 class Experiment:
     """A scenario file, resolved: global settings and one :class:`AgentSpec` per agent."""
 
@@ -199,6 +221,7 @@ class Experiment:
     runtime: RuntimePolicy
     agents: tuple[AgentSpec, ...]
     verdict: VerdictPolicy = VerdictPolicy()
+    couplings: tuple[Coupling, ...] = ()
 
     @property
     def has_links(self) -> bool:

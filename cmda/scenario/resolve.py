@@ -16,6 +16,7 @@ import numpy as np
 from cmda import models as M
 from cmda.models import Box
 from cmda.scenario import generate
+from cmda.scenario.couplings import resolve_couplings
 from cmda.scenario.errors import ScenarioError, brief
 from cmda.scenario.experiment import (
     MAX_WEIGHT_SPREAD,
@@ -360,8 +361,10 @@ def resolve(cfg: ScenarioCfg, source: str, links: Any = None, only: Sequence[str
                             RestartPolicy(rt.restart.max_restarts, rt.restart.backoff, rt.restart.backoff_max),
                             rt.plan_feedback,
                             None if rt.agents_per_process == "auto" else int(rt.agents_per_process))
+    couplings = resolve_couplings(cfg.couplings, ids, {a.id: (a.model.d, a.model.m, bool(a.model.linear))
+                                                       for a in agents}, source)
     v = cfg.verdict
     verdict = VerdictPolicy(v.state_tolerance, v.divergence_margin, v.mpc_failure_rate, v.deadline_miss_rate,
                             v.degrade_on_lost)
     return Experiment(name, source, cfg.description, float(cfg.dt), int(cfg.steps), int(cfg.seed), _frozen(Gamma),
-                      float(cfg.adaptation.epsilon), runtime, tuple(agents), verdict)
+                      float(cfg.adaptation.epsilon), runtime, tuple(agents), verdict, couplings)

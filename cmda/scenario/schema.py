@@ -27,6 +27,7 @@ MAX_AGENTS = 1000            # agents listed one by one
 MAX_GENERATED_AGENTS = 10_000  # agents of a generator (``agents: {count: M, ...}``, cmda.scenario.generate)
 MAX_STEPS = 100_000_000
 MAX_TEXT = 10_000
+MAX_COUPLINGS = 64
 # Physical ranges (docs/reliability.md, "Scenario files"). A sampling period is a period some node keeps
 # on a clock: below a microsecond none can (Linux's default timer slack alone is 50 us), and an ODE model's
 # RK4 step dt/substeps would lose f(x, u) dt in the rounding of x (dt 1e-300: x+ = x, B = 0).
@@ -330,6 +331,40 @@ class VerdictCfg(_Strict):
     degrade_on_lost: bool = True  # degraded: an agent lost its coordinator, or the coordinator an agent
 
 
+_Id = Annotated[str, Field(max_length=64)]
+_Ids = Annotated[list[_Id], Field(max_length=MAX_GENERATED_AGENTS)]  # at least two: checked on resolve
+_Pairs = Annotated[list[Annotated[list[_Id], Field(min_length=2, max_length=2)]], Field(min_length=1, max_length=10**5)]
+_Output = Annotated[list[Annotated[list[float], Field(max_length=MAX_STATE_DIM)]], Field(min_length=1, max_length=16)]
+
+
+class _CouplingBase(_Strict):  # a coupling between agents in the central MPC (issue #27, cmda.scenario.couplings)
+    name: str = Field(pattern=r"^[A-Za-z0-9_\-]{1,64}$", description="the coupling's name (reports, figures)")
+    agents: Union[Literal["all"], _Ids] = Field("all", description="all, or a list of at least two agent ids")
+
+
+class InputBudgetCfg(_CouplingBase):
+    kind: Literal["input_budget"]
+    total: float = Field(gt=0, description="U_total >= sum_i ||u_i||_1 per step, u_i the applied u^m + u^a")
+
+
+class SeparationCfg(_CouplingBase):
+    kind: Literal["separation"]
+    output: _Output = Field(description="C: ||C x_i - C x_j||_2 >= d_min for every pair")
+    d_min: float = Field(gt=0)
+    pairs: Union[Literal["all"], _Pairs] = Field("all", description="all pairs of `agents`, or [id, id] pairs")
+
+
+class FormationCfg(_CouplingBase):
+    kind: Literal["formation", "consensus"]
+    output: _Output = Field(description="C: weight sum_pairs sum_k ||C (x_i,k - x_j,k) - (o_i - o_j)||^2 added")
+    weight: float = Field(gt=0, le=1e6)
+    offsets: dict[str, Annotated[list[float], Field(max_length=16)]] | None = Field(None, description="o_i (or 0)")
+    pairs: Union[Literal["all"], _Pairs] = Field("all", description="all pairs of `agents`, or [id, id] pairs")
+
+
+CouplingCfg = Annotated[Union[InputBudgetCfg, SeparationCfg, FormationCfg], Field(discriminator="kind")]
+
+
 class ScenarioCfg(_Strict):
     name: str | None = Field(None, max_length=200)
     description: str = Field("", max_length=MAX_TEXT)
@@ -353,6 +388,8 @@ class ScenarioCfg(_Strict):
     verdict: VerdictCfg = Field(default_factory=VerdictCfg)
     links: Any = None  # validated by netem.config.LinksConfig below
     names: NamesCfg | None = Field(None, description="names and units of the states, inputs and features")
+    couplings: Annotated[list[CouplingCfg], Field(max_length=MAX_COUPLINGS)] = Field(
+        default_factory=list, description="constraints and costs that couple agents in the central MPC (issue #27)")
 
     @field_validator("dt")
     @classmethod
