@@ -41,6 +41,16 @@ from coordinator.mpc import LinearMPC, MpcResult, fallback
 
 SOLVER_MARGIN = 1e-6  # added to every coupling row: OSQP's residual (eps 1e-9, polished) stays inside it
 CHECK_TOL = 1e-9      # a plan that misses a coupling row (with its tightening) by more is refused
+def _osqp(P: Any, c: np.ndarray, A: Any, lo: np.ndarray, hi: np.ndarray, eps: float) -> tuple[Any, ...]:
+    import osqp
+
+    solver = osqp.OSQP()
+    solver.setup(sp.triu(P, format="csc"), c, A, lo, hi, verbose=False, eps_abs=eps, eps_rel=eps,
+                 max_iter=200_000, polishing=False, warm_starting=False)
+    r = solver.solve(raise_error=False)
+    ok = r.info.status_val == 1 and r.x is not None
+    x = r.x if r.x is not None else np.full(P.shape[0], np.nan)
+    return x, ok, f"osqp {r.info.status}", int(r.info.iter)
 
 
 @dataclass(frozen=True)
@@ -249,7 +259,6 @@ class CoupledSolver:
         C = np.asarray(cp.C, float)
         p = C.shape[0]
         pos = {aid: self._linearization_point(members[aid], C) for aid in cp.agents}  # (N, p) at k = 1..N
-        K = len(cp.agents)
         Y = np.stack([pos[a] for a in cp.agents])                                  # (K, N, p)
         Su = np.stack([members[a].mpc.design.Su.reshape(N, d, n) for a in cp.agents])  # (K, N, d, n)
         F = np.stack([free0[a].reshape(N, d) for a in cp.agents])                  # (K, N, d)
@@ -351,17 +360,11 @@ class CoupledSolver:
     def solve(self, members: Mapping[str, Member]) -> CoupledResult:
         """Every member's plan from one QP; on failure (solver status, or a plan outside a box or coupling
         row), each member's shifted previous plan (the per-agent fallback, :func:`coordinator.mpc.fallback`)."""
-        import osqp
-
         t0 = time.perf_counter()
         P, c, A, lo, hi, nv, tags, b = self._qp(members)
-        solver = osqp.OSQP()
-        solver.setup(sp.triu(P, format="csc"), c, A, lo, hi, verbose=False, eps_abs=self.eps, eps_rel=self.eps,
-                     max_iter=200_000, polishing=False, warm_starting=False)
-        r = solver.solve(raise_error=False)
-        iters = int(r.info.iter)
-        ok = r.info.status_val == 1 and r.x is not None and np.all(np.isfinite(r.x))
-        status = f"osqp {r.info.status}"
+        x, ok, status, iters = _osqp(P, c, A, lo, hi, self.eps)
+        ok = ok and np.all(np.isfinite(x))
+        r = type("R", (), {"x": x})
         slack: dict[str, float] = {}
         if ok:
             z = np.minimum(np.maximum(r.x, lo[:nv]), hi[:nv])

@@ -35,6 +35,7 @@ from cmda.wire import codec, keys
 from cmda.wire.messages import Command, CoordinatorTick
 from coordinator.batching import BATCH_MIN, BatchSolver, Job
 from coordinator.controller import CommandPlan, Joined
+from coordinator.coupled_batching import batcher as coupled_batcher
 from coordinator.served import KEPT, Served
 from coordinator.ticks import Due, ahead, ewma, schedule
 
@@ -65,7 +66,7 @@ class Serving:
     """Methods of the coordinator node that serve a tick (see the module docstring)."""
 
     def _init_serving(self, batch_min: int = BATCH_MIN) -> None:
-        self.batcher = BatchSolver(batch_min)
+        self.batcher = coupled_batcher(self.exp, self.designs, BatchSolver(batch_min), adapt=self.adapt)  # issue #27
         self._collect: list[Request] | None = None  # a turn of run(): requests wait here for its tick
         self._backlog: dict[str, tuple[Any, float | None]] = {}  # joins left for the next turn: (observation, arrival)
         self._join_spent = 0.0  # seconds of joins in this turn

@@ -36,6 +36,7 @@ class CoupledRun:
     solve_ms: list[float] = field(default_factory=list)
     plans: dict[int, dict[str, np.ndarray]] = field(default_factory=dict)  # step -> aid -> planned states
     lost: int = 0
+    step_ms: list[float] = field(default_factory=list)  # every solve of a step together (coupled and alone)
 
 
 def true_slack(couplings, ids: tuple[str, ...], x: np.ndarray, u: np.ndarray) -> dict[str, np.ndarray]:
@@ -63,7 +64,8 @@ def _buffered(plan: MpcResult, age: int, x: np.ndarray, gain: np.ndarray | None)
 
 def simulate(exp, designs: dict[str, AgentDesign] | None = None, *, adapt: bool = True, tighten: bool = True,
              steps: int | None = None, lost: Callable[[str, int], bool] | None = None, hedge: bool = True,
-             keep_plans: tuple[int, ...] = ()) -> CoupledRun:
+             keep_plans: tuple[int, ...] = (), on_solve: Callable[..., None] | None = None) -> CoupledRun:
+    """``on_solve(t, solver, members, result)``: called after each coupled solve (benchmarks/coupling.py)."""
     designs = designs or design_all(exp)
     ids = tuple(a.id for a in exp.agents)
     T = int(steps or exp.steps)
@@ -94,6 +96,7 @@ def simulate(exp, designs: dict[str, AgentDesign] | None = None, *, adapt: bool 
     for t in range(T):
         ua = {aid: adaptive_component(params[aid], states[aid])[1] for aid in ids}
         new: dict[str, MpcResult] = {}
+        ms = 0.0
         for solver in solvers:
             members = {}
             for aid in solver.group:
@@ -106,6 +109,9 @@ def simulate(exp, designs: dict[str, AgentDesign] | None = None, *, adapt: bool 
                 members[aid] = Member(joined[aid].mpc, t - joined[aid].offset, states[aid].x, ua[aid], last[aid],
                                       held=hp)
             res = solver.solve(members)
+            if on_solve is not None:
+                on_solve(t, solver, members, res)
+            ms += res.ms
             run.failures += 0 if res.ok else 1
             run.solve_ms.append(res.ms)
             for n, s in res.slack.items():
@@ -114,6 +120,8 @@ def simulate(exp, designs: dict[str, AgentDesign] | None = None, *, adapt: bool 
         for aid in ids:
             if aid not in in_group:
                 new[aid] = ctrls[aid].command(joined[aid], t, states[aid].x, ua[aid], last[aid]).result
+                ms += new[aid].solve_ms
+        run.step_ms.append(ms)
         if t in keep_plans:
             run.plans[t] = {aid: new[aid].x_plan.copy() for aid in ids}
         for r, aid in enumerate(ids):

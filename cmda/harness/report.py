@@ -199,6 +199,8 @@ def build_metrics(exp: Experiment, mode: str, transport: str, clock: str, traj: 
             links[aid] = {"up": up, "down": down}
     if links:
         met["links"] = links
+    if exp.couplings:  # issue #27: each coupling constraint on the true states and applied inputs
+        met["couplings"] = coupling_metrics(exp, traj)
     if extra:
         met.update(extra)
     met["verdict"] = judge(exp, met)
@@ -218,3 +220,21 @@ def write_outputs(out: Path, exp: Experiment, traj: dict[str, np.ndarray], metri
         from cmda.harness.figures import write_figures
 
         write_figures(out / "figures", exp, traj, baseline=compare_with)
+
+
+def coupling_metrics(exp: Experiment, traj: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Per coupling constraint its least true slack over the run (>= 0: kept; cmda.harness.coupled_loop.true_slack)
+    and the step of it; only when every coupled agent has a trajectory."""
+    from cmda.harness.coupled_loop import true_slack
+
+    ids = tuple(a.id for a in exp.agents if f"{a.id}/x" in traj)
+    if not ids:
+        return {}
+    T = min(traj[f"{a}/u"].shape[0] for a in ids)
+    X = np.stack([traj[f"{a}/x"][:T + 1] for a in ids], axis=1)
+    U = np.stack([traj[f"{a}/u"][:T] for a in ids], axis=1)
+    out: dict[str, Any] = {}
+    present = [c for c in exp.couplings if set(c.agents) <= set(ids)]
+    for name, s in true_slack(present, ids, X, U).items():
+        out[name] = {"least_slack": float(s.min()), "step": int(s.argmin()), "kept": bool(s.min() >= 0.0)}
+    return out

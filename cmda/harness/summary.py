@@ -88,6 +88,10 @@ def report_text(metrics: Mapping[str, Mapping[str, Any]], folder: Path | None, c
     if folder is not None:
         lines.append(f"outputs in {folder}")
     for mode, m in metrics.items():
+        if m.get("couplings"):  # issue #27: the true closed loop against each coupling constraint
+            lines.append(f"couplings ({mode}): " + ", ".join(
+                f"{n} {'kept' if c['kept'] else 'BROKEN'} (least slack {c['least_slack']:+.3g} at step {c['step']})"
+                for n, c in m["couplings"].items()))
         lines.append(summary_line(m["verdict"], mode if compare else None))
     return "\n".join(lines)
 
