@@ -47,6 +47,7 @@ nav:
   - Scenarios:
       - Guide: scenarios.md
       - Schema (generated): schema.md
+      - "Interacting agents: couplings": coupling.md
   - Protocol: protocol.md
   - Architecture: architecture.md
   - Reproduction: reproduction.md

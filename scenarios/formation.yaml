@@ -26,7 +26,7 @@ names:
   features:
     - {name: sin t, label: periodic disturbance, unit: dimensionless}
 constraints:
-  x: {lo: [-6.0, -6.0, -2.0, -2.0], hi: [6.0, 6.0, 2.0, 2.0]}
+  x: {lo: [-6.0, -6.0, -4.0, -4.0], hi: [6.0, 6.0, 4.0, 4.0]}   # no state constraint in the MPC (the paper's): room for the detours
   u: {lo: [-2.0, -2.0], hi: [2.0, 2.0]}
 equilibrium: {x: [0.0, 0.0, 0.0, 0.0], u: [0.0, 0.0]}
 governor: {horizon: 80, Q: 1.0, R: 1.0}

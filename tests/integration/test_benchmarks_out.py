@@ -15,8 +15,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-SCRIPTS = ["check_time.py", "codec.py", "coordinator_ticks.py", "dashboard_overhead.py", "limits.py", "memory.py",
-           "roundtrip.py", "sqp_quick.py", "swarm.py", "sweep.py", "throughput.py", "tls_overhead.py"]
+SCRIPTS = ["check_time.py", "codec.py", "coordinator_ticks.py", "coupling.py", "dashboard_overhead.py", "limits.py",
+           "memory.py", "roundtrip.py", "sqp_quick.py", "swarm.py", "sweep.py", "throughput.py", "tls_overhead.py"]
 
 
 def test_every_benchmark_takes_out_and_defaults_to_runs():

@@ -12,6 +12,7 @@ from __future__ import annotations
 from typing import Any, Iterable
 
 from cmda.harness.reproduction.claim import Claim, g
+from cmda.harness.reproduction.coupling import coupling_claims
 from cmda.harness.reproduction.study_claims import claims as study_claims
 
 KW_REL = 1e-6         # "K_T = -W": ||K_T + W|| below this fraction of ||W||
@@ -257,6 +258,8 @@ def all_claims(results: dict[str, Any]) -> list[Claim]:
     out += design_claims(designs)
     if results.get("study"):
         out += study_claims(results["study"])
+    for name, res in results.get("couplings", {}).items():  # issue #27
+        out += coupling_claims(name, res)
     return out
 
 

@@ -17,6 +17,7 @@ from cmda.harness import sweep, sweep_run
 from cmda.harness.reproduction import cases as C
 from cmda.harness.reproduction import design as D
 from cmda.harness.reproduction import study as S
+from cmda.harness.reproduction.coupling import COUPLED
 
 
 class ReproductionFailed(RuntimeError):
@@ -30,6 +31,10 @@ def _work(item: tuple) -> tuple[tuple, Any, str | None]:
             return item, C.run_case(C.case(item[1])), None
         if kind == "design":
             return item, D.run_design(item[1], bounds=item[2]), None
+        if kind == "coupling":
+            from cmda.harness.reproduction.coupling import run_coupling
+
+            return item, run_coupling(item[1]), None
         if kind == "sweep":
             key, res, err = sweep_run.run_task(item[1])
             return ("sweep", key), res, err
@@ -54,13 +59,14 @@ def reproduce(names: list[str], *, grid: S.Grid | None, bounds: bool, jobs: int,
     items: list[tuple] = [("design", n, True) for n in D.DESIGNS if bounds and n.startswith("cstr")]
     items += [("case", n) for n in cstr_first]
     items += [("design", n, False) for n in D.DESIGNS if not (bounds and n.startswith("cstr"))]
+    items += [("coupling", n) for n in COUPLED]  # issue #27
     main = exact = None
     if grid is not None:
         main, exact = S.grids(grid)
         tasks = {t.key: t for t in list(main.tasks.values()) + list(exact.tasks.values())}
         items += [("sweep", t) for t in tasks.values()]
-    log(f"cmda reproduce: {len(names)} cases, {len(D.DESIGNS)} designs"
-        + (f", {len(items) - len(names) - len(D.DESIGNS)} study runs" if grid is not None else "")
+    log(f"cmda reproduce: {len(names)} cases, {len(D.DESIGNS)} designs, {len(COUPLED)} coupled fleet(s)"
+        + (f", {len(items) - len(names) - len(D.DESIGNS) - len(COUPLED)} study runs" if grid is not None else "")
         + f" on {jobs} worker(s)")
     results: dict[tuple, Any] = {}
     done = 0
@@ -85,7 +91,8 @@ def reproduce(names: list[str], *, grid: S.Grid | None, bounds: bool, jobs: int,
             for out in pool.imap_unordered(_work, items, chunksize=1):
                 take(out)
     doc: dict[str, Any] = {"cases": {n: results[("case", n)] for n in names},
-                           "designs": {n: results[("design", n)] for n in D.DESIGNS}}
+                           "designs": {n: results[("design", n)] for n in D.DESIGNS},
+                           "couplings": {n: results[("coupling", n)] for n in COUPLED}}
     if grid is not None and main is not None and exact is not None:
         res = {k[1]: v for k, v in results.items() if k[0] == "sweep"}
         from cmda.scenario.load import parse_experiment

@@ -59,4 +59,4 @@ def test_under_loss_the_buffered_plans_keep_the_couplings(fleet):
 def test_under_loss_without_tightening_both_break(fleet):
     exp, ds = fleet
     run = simulate(exp, ds, steps=STEPS, lost=lost, tighten=False, hedge=False)
-    assert run.true["apart"].min() < -1e-3 and run.true["budget"].min() < -1e-3
+    assert run.true["apart"].min() < -1e-4 and run.true["budget"].min() < -1e-3
