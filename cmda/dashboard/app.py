@@ -91,12 +91,13 @@ class Dashboard:
                  bind_ip: str = "127.0.0.1", web_viewer: bool = True, quiet: bool = False,
                  signals: Mapping[str, Signals] | None = None, notebook: Any = None, view: str = "auto",
                  focus: Sequence[str] = (), focus_max: int = 32, fleet_threshold: int = FLEET_THRESHOLD,
-                 fleet_every: int = 1):
+                 fleet_every: int = 1, couplings: Sequence[Any] = ()):
         if mode not in (*MODES, "notebook"):
             raise ValueError(f"mode: expected one of {(*MODES, 'notebook')}, got {mode!r}")
         if view not in VIEWS:
             raise ValueError(f"view: expected one of {VIEWS}, got {view!r}")
         self.view, self.fleet_threshold = view, int(fleet_threshold)
+        self.couplings = tuple(c for c in couplings if getattr(c, "is_constraint", False))  # issue #27
         self._focus, self._focus_max = tuple(focus), int(focus_max)
         self.fleet_every = max(1, int(fleet_every))  # fleet view: decode unfocused rows of every n-th step only
         self.sampled_out = 0  # rows accounted for from their header only (fleet_every > 1)
@@ -116,7 +117,8 @@ class Dashboard:
         self._last_flush = time.monotonic()
         self._closed = False
         known = max(len(set(agent_ids)), len(self.signals))  # the scenario's agents, when given
-        if mode != "none" and (view == "fleet" or (view == "auto" and known > self.fleet_threshold)):
+        crowd = known > self.fleet_threshold or bool(self.couplings)  # a coupled run: the fleet view's slack
+        if mode != "none" and (view == "fleet" or (view == "auto" and crowd)):
             self._start_fleet(())
             agent_ids = sorted(self.fleet.focus)  # type: ignore[union-attr]
         self.recording: Recording
@@ -155,10 +157,10 @@ class Dashboard:
     def _start_fleet(self, detailed: Iterable[str]) -> None:
         """The fleet view on: the named agents and ``detailed`` (those already shown) keep their panels."""
         self.fleet = FleetMapper(self.run_id, focus=(*self._focus, *detailed), focus_max=self._focus_max,
-                                 every=self.fleet_every)
+                                 every=self.fleet_every, couplings=self.couplings)
 
     def _blueprint(self, agents: Iterable[str]) -> Any:
-        return build_blueprint(agents, self.signals, fleet=self.fleet is not None)
+        return build_blueprint(agents, self.signals, fleet=self.fleet is not None, coupled=bool(self.couplings))
 
     @property
     def blueprints_sent(self) -> int:

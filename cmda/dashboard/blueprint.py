@@ -51,8 +51,9 @@ def agent_views(a: str, signals: Signals | None = None) -> list[rrb.TimeSeriesVi
     ]
 
 
-def fleet_views() -> list[Any]:
-    """The fleet tab's views: p50/p90/max over agents per metric, histograms, the worst agents."""
+def fleet_views(coupled: bool = False) -> list[Any]:
+    """The fleet tab's views: p50/p90/max over agents per metric, histograms, the worst agents (and, ``coupled``,
+    each coupling constraint's least true slack)."""
     views: list[Any] = [rrb.TimeSeriesView(name=f"fleet: {LABELS[m]}, p50 / p90 / max over agents",
                                            origin=f"/fleet/{m}") for m in METRICS]
     views.append(rrb.TimeSeriesView(name="fleet: agents, deadline misses of all agents", origin="/fleet",
@@ -60,11 +61,14 @@ def fleet_views() -> list[Any]:
     views += [rrb.BarChartView(name=f"fleet: histogram of {LABELS[m]} (agents per bin)",
                                origin=f"/fleet/hist/{m}") for m in HISTOGRAMS]
     views.append(rrb.TextDocumentView(name="fleet: worst agents", origin="/fleet/worst"))
+    if coupled:
+        views.append(rrb.TimeSeriesView(name="fleet: coupling slack (least true slack per coupling; < 0: broken)",
+                                        origin="/fleet/coupling"))
     return views
 
 
 def build_blueprint(agent_ids: Iterable[str], signals: Mapping[str, Signals] | None = None, *,
-                    fleet: bool = False) -> rrb.Blueprint:
+                    fleet: bool = False, coupled: bool = False) -> rrb.Blueprint:
     """The default layout: one tab per agent (a 3x3 grid of time series) plus a coordinator tab.
 
     ``signals``: names and units per agent id (the scenario's), shown in the views' titles. ``fleet``:
@@ -72,7 +76,7 @@ def build_blueprint(agent_ids: Iterable[str], signals: Mapping[str, Signals] | N
     (the focused agents, docs/dashboard.md)."""
     named = {entity_name(a): s for a, s in (signals or {}).items()}
     agents = sorted({entity_name(a) for a in agent_ids})
-    tabs: list[Any] = [rrb.Grid(*fleet_views(), grid_columns=4, name="fleet")] if fleet else []
+    tabs: list[Any] = [rrb.Grid(*fleet_views(coupled), grid_columns=4, name="fleet")] if fleet else []
     tabs += [rrb.Grid(*agent_views(a, named.get(a)), grid_columns=3, name=f"agent {a}") for a in agents]
     misses = [f"/agents/{a}/deadline_misses" for a in agents] or ["/agents/*/deadline_misses"]
     tabs.append(rrb.Grid(

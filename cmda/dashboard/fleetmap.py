@@ -17,6 +17,9 @@ Outputs (for :mod:`cmda.dashboard.app`, like :mod:`cmda.dashboard.mapping`'s):
 * ``fleet/deadline_misses_total``: the sum over agents of their cumulative deadline misses;
 * ``fleet/hist/<metric>``: :class:`Bars`, a histogram over agents every ``hist_every`` steps;
 * ``fleet/worst``: :class:`Texts`, a Markdown table of the worst agents per metric, as often;
+* ``fleet/coupling/<name>``: a run with couplings (issue #27): each coupling constraint's least true slack
+  at the step (separation: the least ``||C x_i - C x_j|| - d_min`` over its pairs; budget: ``total -
+  sum_i ||u_i||_1``), from the agents' latest reported ``x`` and applied ``u`` (< 0: broken);
 * :class:`Focus`: the agents whose own panels are logged changed (named ones, the first agents, and
   every agent that has been among the ``focus_worst`` worst by tracking error, up to ``focus_max``).
 """
@@ -74,8 +77,12 @@ class FleetMapper:
     """One run's telemetry -> the fleet entities (module doc). ``focus``: agents always detailed."""
 
     def __init__(self, run_id: str, *, focus: Iterable[str] = (), focus_worst: int = 3, focus_max: int = 32,
-                 worst_k: int = 8, hist_every: int = 10, bins: int = 20, flush_every: int = 64, every: int = 1):
+                 worst_k: int = 8, hist_every: int = 10, bins: int = 20, flush_every: int = 64, every: int = 1,
+                 couplings: Iterable[object] = ()):
         self.run_id = run_id
+        self.couplings = [c for c in couplings if getattr(c, "is_constraint", False)]
+        self._xu: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # agent -> latest (x, u), for the couplings
+        self._slack: list[list[float]] = []   # per closed step: each coupling's least true slack
         self.agg = FleetAggregator(METRICS, bins=bins, worst_k=worst_k, hist_every=hist_every)
         self.focus_worst, self.focus_max = int(focus_worst), max(0, int(focus_max))
         self.flush_every = max(1, int(flush_every))
@@ -87,6 +94,7 @@ class FleetMapper:
         self._ticks: list[FleetTick] = []
         self._out: list[object] = []
         self._styled = False
+        self._coupling_styled = False
         self.pending = 0
 
     def detailed(self, agent: str) -> bool:
@@ -113,6 +121,8 @@ class FleetMapper:
                 if self._open % self.every == 0:
                     self.close_step(self._open)
                 self._open = step
+            if self.couplings:
+                self._xu[entity_name(hdr.sender)] = (np.asarray(m.x, float).ravel(), np.asarray(m.u, float).ravel())
             x, ref = m.x.ravel().tolist(), m.x_ref.ravel().tolist()
             agg.observe_agent(entity_name(hdr.sender), (
                 ("tracking_error", math.dist(x, ref) if len(ref) == len(x) else math.nan),  # NaN if no reference
@@ -140,6 +150,8 @@ class FleetMapper:
         """A fleet row at ``step`` from the latest values now (call it per tick for a per-tick feed)."""
         tick = self.agg.tick(step)
         self._ticks.append(tick)
+        if self.couplings:
+            self._slack.append([coupling_slack(c, self._xu) for c in self.couplings])
         self.pending += 1
         if tick.worst and self.focus_max and len(self.focus) < self.focus_max:
             worst = [a for a, _ in tick.worst.get("tracking_error", [])[: self.focus_worst] if a not in self.focus]
@@ -180,6 +192,14 @@ class FleetMapper:
                         np.array([[t.agents, t.stats["tracking_error"][0]] for t in ticks], dtype=np.float64)))
         put(ColumnBatch("fleet/deadline_misses_total", steps, sim,
                         np.array([t.sums["deadline_misses"] for t in ticks], dtype=np.float64)))
+        if self.couplings:
+            slack, self._slack = np.array(self._slack, dtype=np.float64), []
+            for k, c in enumerate(self.couplings):
+                name = getattr(c, "name")
+                if not self._coupling_styled:
+                    put(SeriesStyle(f"fleet/coupling/{name}", "lines", [f"{name}: least true slack"], widths=1.5))
+                put(ColumnBatch(f"fleet/coupling/{name}", steps, sim, slack[:, k:k + 1]))
+            self._coupling_styled = True
         docs = [(t, _worst_table(t)) for t in ticks if t.worst]
         for t in ticks:
             for m in HISTOGRAMS:
@@ -190,6 +210,18 @@ class FleetMapper:
         if docs:
             s = np.array([t.step for t, _ in docs], dtype=np.int64)
             put(Texts("fleet/worst", s, s * self._dt if self._dt else None, [d for _, d in docs]))
+
+
+def coupling_slack(c: object, xu: dict[str, tuple[np.ndarray, np.ndarray]]) -> float:
+    """A coupling constraint's least true slack from the agents' latest ``(x, u)`` (NaN until all reported)."""
+    ids = [entity_name(a) for a in getattr(c, "agents")]
+    if any(a not in xu for a in ids):
+        return math.nan
+    if getattr(c, "kind") == "separation":
+        C = np.asarray(getattr(c, "C"), float)
+        y = [C @ xu[a][0] for a in ids]
+        return float(min(np.linalg.norm(y[i] - y[j]) for i, j in getattr(c, "pairs")) - getattr(c, "d_min"))
+    return float(getattr(c, "total") - sum(np.abs(xu[a][1]).sum() for a in ids))
 
 
 def styles() -> list[SeriesStyle]:

@@ -73,7 +73,8 @@ def execute(exp: Experiment, scenario_path: Path, work: Path, *, mode: str, tran
 
             work.mkdir(parents=True, exist_ok=True)
             dash = Dashboard(run_id, mode=viewer, rrd_path=str(work / "run.rrd"),
-                             signals={a.id: signals_of(a) for a in exp.agents}, notebook=notebook)
+                             signals={a.id: signals_of(a) for a in exp.agents}, notebook=notebook,
+                             couplings=exp.couplings)
             observer = dash.handle
         try:
             run = run_inproc(exp, run_id, adapt=adapt, steps=steps, observer=observer, progress=progress,

@@ -169,3 +169,28 @@ def test_fleet_every_n_decodes_the_sampled_steps_only_and_gives_the_same_fleet_r
     for m in METRICS:
         a, b = _values(tmp_path / "full.rrd", f"/fleet/{m}"), _values(tmp_path / "every.rrd", f"/fleet/{m}")
         assert {k: a[k] for k in b} == b, m  # the sampled steps' rows are those of the full stream
+
+
+def test_a_coupled_run_shows_each_coupling_constraints_slack(tmp_path):
+    """Issue #27: with couplings the dashboard opens the fleet view (even for few agents) and logs each
+    coupling constraint's least true slack from the agents' reported x and u."""
+    import numpy as np
+
+    from cmda.dashboard.fleetmap import coupling_slack
+    from cmda.scenario.experiment import Coupling
+
+    agents = ["a1", "a2", "a3"]
+    sep = Coupling("apart", "separation", tuple(agents), C=np.eye(2), d_min=0.1, pairs=((0, 1), (0, 2), (1, 2)))
+    budget = Coupling("budget", "input_budget", tuple(agents), total=2.0)
+    cost = Coupling("flock", "consensus", tuple(agents), C=np.eye(2), weight=1.0, pairs=((0, 1),))
+    dash = _run(tmp_path / "c.rrd", agents, 40, couplings=(sep, budget, cost))
+    assert dash.fleet is not None
+    steps = _steps(tmp_path / "c.rrd")
+    assert "/fleet/coupling/apart" in steps and "/fleet/coupling/budget" in steps
+    assert "/fleet/coupling/flock" not in steps  # a cost has no slack
+    assert "fleet: coupling slack (least true slack per coupling; < 0: broken)" in _names(tmp_path / "c.rrd")
+    xu = {"a1": (np.array([0.0, 0.0]), np.array([0.5])), "a2": (np.array([0.3, 0.4]), np.array([-1.0])),
+          "a3": (np.array([3.0, 4.0]), np.array([0.25]))}
+    assert coupling_slack(sep, xu) == pytest.approx(0.5 - 0.1)
+    assert coupling_slack(budget, xu) == pytest.approx(2.0 - 1.75)
+    assert np.isnan(coupling_slack(sep, {"a1": xu["a1"]}))  # until every agent has reported
