@@ -48,6 +48,7 @@ def test_without_tightening_the_separation_breaks(fleet):
     assert run.true["apart"].min() < -1e-5        # ... the true states do not
 
 
+@pytest.mark.slow
 def test_under_loss_the_buffered_plans_keep_the_couplings(fleet):
     exp, ds = fleet
     run = simulate(exp, ds, steps=STEPS, lost=lost)
@@ -56,6 +57,7 @@ def test_under_loss_the_buffered_plans_keep_the_couplings(fleet):
         assert slack.min() >= 0.0, name
 
 
+@pytest.mark.slow
 def test_under_loss_without_tightening_both_break(fleet):
     exp, ds = fleet
     run = simulate(exp, ds, steps=STEPS, lost=lost, tighten=False, hedge=False)
