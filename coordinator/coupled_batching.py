@@ -74,10 +74,15 @@ class CoupledBatches:
                 by_group.setdefault(id(s), []).append(i)
         for s in self.solvers:
             idx = by_group.get(id(s), [])
-            if not idx:
-                continue
-            for i, plan in zip(idx, self._group(s, [jobs[i] for i in idx])):
-                out[i] = plan
+            by_step: dict[int, list[int]] = {}
+            for i in idx:  # members a step apart (lockstep over Zenoh): one solve per step, the earlier first
+                by_step.setdefault(jobs[i].step, []).append(i)
+            for step in sorted(by_step):
+                sub = by_step[step]
+                for i, plan in zip(sub, self._group(s, [jobs[i] for i in sub])):
+                    out[i] = plan
+                    if plan is not None:
+                        self._last[jobs[i].aid] = (plan.result, step)
         rest = [i for i, p in enumerate(out) if p is None]
         for i, plan in zip(rest, self.base.solve([jobs[i] for i in rest])):
             out[i] = plan
@@ -106,7 +111,8 @@ class CoupledBatches:
             joined = self._joined(aid)
             last = self._last.get(aid)
             k = step - joined.offset
-            if last is not None and last[1] == step:  # answered at this step: what it applies
+            if last is not None and last[1] >= step:  # answered at this step: what it applies (a member already
+                # a step ahead, lockstep over Zenoh: its newer plan, a step late; docs/coupling.md, limits)
                 res = last[0]
                 members[aid] = Member(joined.mpc, k, res.x_plan[0], self._ua[aid], None,  # the u^a it adds
                                       fixed=(res.u_plan, res.x_plan))
