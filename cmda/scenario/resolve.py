@@ -360,7 +360,8 @@ def resolve(cfg: ScenarioCfg, source: str, links: Any = None, only: Sequence[str
                             rt.lease, rt.run_timeout, rt.join_timeout, rt.rejoin_timeout,
                             RestartPolicy(rt.restart.max_restarts, rt.restart.backoff, rt.restart.backoff_max),
                             rt.plan_feedback,
-                            None if rt.agents_per_process == "auto" else int(rt.agents_per_process))
+                            None if rt.agents_per_process == "auto" else int(rt.agents_per_process),
+                            rt.host_messages)
     couplings = resolve_couplings(cfg.couplings, ids, {a.id: (a.model.d, a.model.m, bool(a.model.linear))
                                                        for a in agents}, source)
     v = cfg.verdict

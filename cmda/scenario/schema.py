@@ -7,6 +7,9 @@ Strict and bounded (docs/reliability.md, "scenario files"): numbers must be numb
 boolean is not 1, a string is not a number), finite, and every size that decides how much is
 built -- horizons, state/input/feature dimensions, matrix rows, agents -- has an upper bound
 (the ``MAX_*`` constants), checked before anything is built.
+
+Size: every key of the file format in one module (docs/schema.md is generated from it); split, one schema
+would be scattered over several files.
 """
 
 from __future__ import annotations
@@ -310,6 +313,9 @@ class RuntimeCfg(_Strict):
     agents_per_process: Annotated[int, Field(ge=1, le=MAX_GENERATED_AGENTS)] | Literal["auto"] = Field(
         "auto", description="cmda run over Zenoh: agents hosted per agent process (one Zenoh session each); "
                             "auto: one per process up to 16 agents, else 4 processes (cmda.harness.packing)")
+    host_messages: bool = Field(False, description="a host of many agents sends their observations in one "
+                                "ObservationBatch per turn and gets one CommandBatch per coordinator tick "
+                                "(docs/protocol.md, host batches); false: one message per agent")
 
     @model_validator(mode="after")
     def _consistent(self) -> "RuntimeCfg":
