@@ -68,6 +68,10 @@ def judge(exp: Experiment, met: dict[str, Any]) -> dict[str, Any]:
                             f"{m.get('lost_s', 0.0):.2f} s, {m.get('fallback_steps', 0)} fallback steps)")
         if v.degrade_on_lost and (m.get("lost_by_coordinator") or m.get("losses_by_coordinator")):
             degraded.append(f"the coordinator lost agent {aid} ({m.get('losses_by_coordinator') or 1} time(s))")
+    for name, c in (met.get("couplings") or {}).items():  # issue #27: the true closed loop keeps each coupling
+        if float(c.get("least_slack", 0.0)) < -v.state_tolerance:
+            failed.append(f"coupling {name} violated: its least true slack is {c['least_slack']:.3g} at step "
+                          f"{c.get('step')} (tolerance {v.state_tolerance:g})")
     status = FAILED if failed else DEGRADED if degraded else OK
     return {"status": status, "reasons": failed + degraded}
 

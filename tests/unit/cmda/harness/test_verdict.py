@@ -72,3 +72,15 @@ def test_worst_and_the_summary_line():
     assert worst([OK, DEGRADED]) == DEGRADED and worst([DEGRADED, FAILED, OK]) == FAILED and worst([]) == OK
     assert summary_line({"status": OK, "reasons": []}) == "verdict: ok"
     assert summary_line({"status": FAILED, "reasons": ["a", "b"]}, "baseline") == "verdict (baseline): failed -- a; b"
+
+
+def test_a_broken_coupling_fails_the_run_and_a_kept_one_does_not(exp):
+    """Issue #27: a coupling constraint the true closed loop broke is a failed run (the honest outcome)."""
+    met = _clean(exp)
+    met["couplings"] = {"budget": {"least_slack": 0.0, "step": 3, "kept": True},
+                        "apart": {"least_slack": -1e-7, "step": 9, "kept": False}}  # within the state tolerance
+    assert judge(exp, met)["status"] == OK
+    met["couplings"]["budget"] = {"least_slack": -1.27, "step": 17, "kept": False}
+    v = judge(exp, met)
+    assert v["status"] == FAILED and v["reasons"] == [
+        "coupling budget violated: its least true slack is -1.27 at step 17 (tolerance 1e-06)"]
