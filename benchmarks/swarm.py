@@ -158,7 +158,8 @@ def one(M: int, steps: int, per_process: int | None, work: Path, host_messages: 
             "agent_steps_counted": total, "agents_with_misses": with_misses,
             "rtt_ms_p50_median": float(np.median(rtt50)) if rtt50 else None,
             "rtt_ms_p99_median": float(np.median(rtt99)) if rtt99 else None,
-            "verdict": res.metrics.get("verdict", {}).get("status"), "hosts": hosts}
+            "verdict": res.metrics.get("verdict", {}).get("status"),
+            "verdict_reasons": (res.metrics.get("verdict", {}).get("reasons") or [])[:5], "hosts": hosts}
 
 
 def main() -> None:
