@@ -2,6 +2,7 @@
 host processes (issue #22: many agents per process).
 
     python benchmarks/swarm.py --agents 100 1000 --steps 200 [--per-process N] [--out DIR]
+    python benchmarks/swarm.py --agents 3000 --shards 3 --no-baseline --run-timeout 600   # sharded (issue #22)
 
 Per ``M``: one secured run (mutual TLS + ACL, one ``host-<name>`` identity per host process), the
 scenario's packing (``auto``: 4 hosts above 16 agents) unless ``--per-process``, ``--clock realtime`` at
@@ -15,6 +16,10 @@ without the report and figures). Measured:
 * ``miss_rate``: deadline misses over agent-steps after the first second (steps >= 1 s / dt), as issue
   #22's table counts them, with ``agents_with_misses``;
 * the agents' round trip p50/p99 (median over agents), the hosts' batching counters (from their logs).
+
+``--shards N``: the fleet served by ``N`` coordinator processes (:mod:`cmda.harness.shards`; the row adds each
+shard's tick counters); ``--run-timeout S``: the scenario's ``runtime.run_timeout`` (the coordinators stop
+serving after ``S`` s, the launch after ``S + 120`` s): a bound on a run that cannot keep up.
 
 The baseline in the same command is ``M = 10`` one process per agent (today's default for small ``M``).
 The result goes to ``runs/benchmarks/swarm.json`` (``--out``). Nothing here is asserted.
@@ -39,13 +44,17 @@ sys.path.insert(0, str(ROOT))
 from benchmarks._out import add_out_argument, write_result  # noqa: E402
 
 
-def one(M: int, steps: int, per_process: int | None, work: Path) -> dict:
+def one(M: int, steps: int, per_process: int | None, work: Path, shards: int = 1,
+        run_timeout: float | None = None) -> dict:
     import cmda
     from cmda.harness import report
     from cmda.harness.execute import execute
-    from cmda.harness.packing import pack
+    from cmda.harness.shards import groups as shard_groups
+    from cmda.harness.shards import split
 
     exp = cmda.load(ROOT / "scenarios" / "swarm.yaml").replace(agents={"count": M})
+    if run_timeout is not None:
+        exp = exp.replace(runtime={"run_timeout": float(run_timeout)})
     scen = work / f"swarm-{M}.yaml"
     scen.write_text(exp.to_yaml())
     first: list[float] = []
@@ -58,7 +67,7 @@ def one(M: int, steps: int, per_process: int | None, work: Path) -> dict:
     w0 = time.time()
     res = execute(exp.resolved, scen, work / f"run-{M}", mode="adaptive", transport="zenoh", clock="realtime",
                   time_scale=1.0, steps=steps, viewer="none", zenoh_config=None, progress=progress,
-                  agents_per_process=per_process)
+                  agents_per_process=per_process, shards=shards)
     wall = time.monotonic() - t0
     ready = work / f"run-{M}" / "logs" / "coordinator.ready"
     dt = exp.dt
@@ -80,8 +89,14 @@ def one(M: int, steps: int, per_process: int | None, work: Path) -> dict:
         m = re.search(r": (\{'agents'.*\})$", log.read_text(), re.M)
         if m:
             hosts.append(ast.literal_eval(m.group(1)))
-    groups = pack(exp.agent_ids, per_process or exp.resolved.runtime.agents_per_process)
-    return {"M": M, "steps": steps, "processes": len(groups), "agents_per_process": max(len(g.agents) for g in groups),
+    groups = [g for _, g in shard_groups(split(exp.agent_ids, shards),
+                                         per_process or exp.resolved.runtime.agents_per_process)]
+    coord = res.metrics.get("coordinator", {})
+    return {"M": M, "steps": steps, "shards": shards, "processes": len(groups),
+            "agents_per_process": max(len(g.agents) for g in groups),
+            "shard_ticks": {k: v.get("ticks") for k, v in (coord.get("shards") or {}).items()} or None,
+            "ticks": coord.get("ticks"), "coordinator_restarts": coord.get("restarts"),
+            "run_timeout_s": run_timeout, "timed_out": coord.get("timed_out"),
             "startup_s": round(first[0] - t0, 2) if first else None,
             "coordinator_ready_s": round(ready.stat().st_mtime - w0, 2) if ready.exists() else None,
             "wall_s": round(wall, 1), "miss_rate": misses / total if total else None, "misses": misses,
@@ -97,15 +112,19 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--per-process", type=int, default=None, help="agents per host process (default: auto)")
     ap.add_argument("--no-baseline", action="store_true", help="skip M = 10, one process per agent")
+    ap.add_argument("--shards", type=int, default=1, help="coordinator processes (default 1)")
+    ap.add_argument("--run-timeout", type=float, default=None, metavar="S",
+                    help="runtime.run_timeout of the scenario: bounds a run that cannot keep up")
     add_out_argument(ap)
     args = ap.parse_args()
     rows = []
     with tempfile.TemporaryDirectory(prefix="cmda-swarm-bench-") as tmp:
         plan = ([] if args.no_baseline else [(10, 1)]) + [(M, args.per_process) for M in args.agents]
         for M, per in plan:
-            print(f"swarm: M = {M}, {'auto' if per is None else per} agents per process, {args.steps} realtime steps",
-                  flush=True)
-            row = one(M, args.steps, per, Path(tmp))
+            n = 1 if per == 1 and M == 10 else args.shards
+            print(f"swarm: M = {M}, {'auto' if per is None else per} agents per process, {n} coordinator(s), "
+                  f"{args.steps} realtime steps", flush=True)
+            row = one(M, args.steps, per, Path(tmp), n, args.run_timeout)
             rows.append(row)
             print(f"  {row}", flush=True)
             write_result(args.out, "swarm", {"rows": rows, "partial": True})  # kept if a later M is stopped

@@ -10,37 +10,35 @@ runs until every agent has finished, or has been given up by the scenario's time
 observations (netem) are bridged by predicting the state with the nominal model and the inputs the
 agent acknowledged.
 
-Restarts: an agent that joins mid-run (this coordinator replaces a crashed or stalled one) is
-rebuilt from what it reports in its :class:`~cmda.wire.messages.AgentStatus`: the governor is
-solved from the agent's join state (the same reference the first coordinator had) and indexed
-by the agent's step, the MPC warm-started from the plan the agent holds. The process driver
-(:meth:`CoordinatorNode.run`) handles everything waiting in its inbox at once and serves only
-each agent's newest observation (older ones are ``superseded``), so a coordinator that was frozen
-resumes from the agents' present, not from its backlog. Those are served as one *tick*
-(:mod:`coordinator.serving`): scheduled longest-unserved first, deferred or dropped as late under overload
-(:mod:`coordinator.ticks`), solved together where they share a linear design (:mod:`coordinator.batching`),
-reported in one telemetry message. The joins of a turn take at most ``join_budget_s``; the others wait for
-the next turn, and idle time prepares the next agents' governors ahead of their joins.
+Restarts: an agent that joins mid-run (this coordinator replaces a crashed or stalled one) is rebuilt from what it
+reports in its :class:`~cmda.wire.messages.AgentStatus`: the governor is solved from the agent's join state (the
+same reference the first coordinator had) and indexed by the agent's step, the MPC warm-started from the plan the
+agent holds. The process driver (:meth:`CoordinatorNode.run`) handles everything waiting in its inbox at once and
+serves only each agent's newest observation (older ones are ``superseded``), so a coordinator that was frozen
+resumes from the agents' present, not from its backlog. Those are served as one *tick* (:mod:`coordinator.serving`):
+scheduled longest-unserved first, deferred or dropped as late under overload (:mod:`coordinator.ticks`), solved
+together where they share a linear design (:mod:`coordinator.batching`), reported in one telemetry message. The
+joins of a turn take at most ``join_budget_s``; the others wait for the next turn, and idle time prepares the next
+agents' governors ahead of their joins.
 
-Every input is checked before use (:mod:`cmda.wire.validate`): a payload is bounded in size before
-it is decoded, an observation must have the scenario's shapes and finite numbers, and its step
-must lie within a window of the last step served to that agent that only time widens: as many
-steps ahead as the time since it was last served allows, plus the horizon (an agent moves at most
-one step per period, or per ``dt`` while paced without its coordinator). An observation beyond the
-window is dropped and counted and changes nothing, however many come (issue #21). A final
-observation is taken at any step. Any exception while handling one message is an event and a
-counted drop (``internal-error``), never the end of the node.
+Every input is checked before use (:mod:`cmda.wire.validate`): a payload is bounded in size before it is decoded, an
+observation must have the scenario's shapes and finite numbers, and its step must lie within a window of the last
+step served to that agent that only time widens: as many steps ahead as the time since it was last served allows,
+plus the horizon (an agent moves at most one step per period, or per ``dt`` while paced without its coordinator). An
+observation beyond the window is dropped and counted and changes nothing, however many come (issue #21). A final
+observation is taken at any step. Any exception while handling one message is an event and a counted drop
+(``internal-error``), never the end of the node.
 
-The coordinator draws a fresh incarnation id when it starts: its liveliness token is
-``alive/coordinator/<incarnation>`` and every command carries the id (``agent/gate.py``). On a
-secured run (the coordinator's session is the Zenoh router) it also watches which sessions
-connect (:func:`cmda.transport.security.on_link`): a second session with a known certificate, or
-one with no identity of the run, is reported as a warning.
+The coordinator draws a fresh incarnation id when it starts: its liveliness token is ``alive/coordinator/<incarnation>``
+and every command carries the id (``agent/gate.py``). On a secured run (the coordinator's session is the Zenoh
+router) it also watches which sessions connect (:func:`cmda.transport.security.on_link`): a second session with a
+known certificate, or one with no identity of the run, is reported as a warning. A shard (``fleet``: the agents
+of the other shards, :mod:`cmda.harness.shards`) serves its agents and ignores the others' messages.
 
-Drivers, as for the agent: :meth:`CoordinatorNode.run` blocks on the inbox (a process over
-Zenoh), :meth:`CoordinatorNode.poll` handles what the inbox holds and returns (the in-process
-scheduler). Transport callbacks only enqueue. The clock only decides the emulated links'
-time base (:meth:`cmda.node.clock.Clock.link_sender`) and, in real time, the observations' deadlines.
+Drivers, as for the agent: :meth:`CoordinatorNode.run` blocks on the inbox (a process over Zenoh),
+:meth:`CoordinatorNode.poll` handles what the inbox holds and returns (the in-process scheduler). Transport
+callbacks only enqueue. The clock only decides the emulated links' time base
+(:meth:`cmda.node.clock.Clock.link_sender`) and, in real time, the observations' deadlines.
 """
 
 from __future__ import annotations
@@ -90,7 +88,8 @@ class CoordinatorNode(Membership, Serving, NodeBase):
                  adapt: bool = True, designs: dict[str, AgentDesign] | None = None,
                  downlinks: dict[str, Any] | None = None, incarnation: str | None = None,
                  sessions: Mapping[str, str] | None = None, monotonic: Any = time.monotonic,
-                 record_dir: Path | None = None, batch_min: int = BATCH_MIN):
+                 record_dir: Path | None = None, batch_min: int = BATCH_MIN, record_name: str = "coordinator",
+                 fleet: frozenset[str] = frozenset()):
         super().__init__(run_id, ROLE, monotonic=monotonic)
         self.exp, self.tr, self.adapt = exp, transport, adapt
         self.incarnation = incarnation if incarnation is not None else new_incarnation()
@@ -113,7 +112,8 @@ class CoordinatorNode(Membership, Serving, NodeBase):
         self.timed_out = False
         self._laws: dict[str, FallbackDesign | None] = {}
         # record_dir: stream to <dir>/coordinator.<k>.rec (readable after a SIGKILL); else in memory
-        self.recorder = StreamWriter("coordinator", record_dir)
+        self.recorder = StreamWriter(record_name, record_dir)
+        self.fleet = fleet - set(self.served)  # a shard: the other shards' agents (their messages are ignored)
         self._flushed_at = self._monotonic()
         self._k_tel = keys.telemetry(run_id, "coordinator", ROLE)
         self._k_event = keys.telemetry(run_id, "event", ROLE)
@@ -158,6 +158,8 @@ class CoordinatorNode(Membership, Serving, NodeBase):
 
     def _decode(self, key: str, payload: bytes) -> tuple[str, object] | None:
         aid = keys.last_chunk(key)
+        if aid in self.fleet:  # another shard's agent (cmda.harness.shards): not for us
+            return None
         if aid not in self.served:
             self.reject("unknown-agent", f"a message on {key[:120]}: not an agent of this scenario")
             return None

@@ -177,7 +177,7 @@ def load_certs(args: argparse.Namespace) -> Any:
 
     try:
         rc = load_run_certs(args.tls)
-        if not rc.hosts:  # no agent host: nothing to read (and no cryptography to import at a node's start)
+        if not rc.hosts and not rc.shards:  # no host or shard: nothing to read (no cryptography to import at start)
             return rc
         from cmda.transport.certs import with_host_agents
 

@@ -1,4 +1,8 @@
-"""``cmda coordinator SCENARIO``: the coordinator node, by hand, on this machine or another."""
+"""``cmda coordinator SCENARIO``: the coordinator node, by hand, on this machine or another.
+
+``--shard k/N``: one of ``N`` coordinators of a sharded fleet (:mod:`cmda.harness.shards`): it resolves, designs
+and serves only the ``k``-th slice of the agents; shard 1 is the run's router, the others its clients
+(``--connect``; secured: as ``coordinator-s<k>``, whose certificate names its agents)."""
 
 from __future__ import annotations
 
@@ -41,6 +45,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "joins mid-run; --resume also says so when it starts)")
     p.add_argument("--time-scale", type=float, default=1.0, metavar="S",
                    help="realtime: the agents' --time-scale (bounds the steps an observation may skip)")
+    p.add_argument("--shard", metavar="k/N",
+                   help="serve only the k-th of N slices of the agents (scenario order; cmda run --shards N starts "
+                        "all N): shard 1 listens (the router), the others --connect to it")
+    p.add_argument("--linger", action="store_true",
+                   help="once its agents are done, keep the session open (route) until SIGTERM: shard 1 of a sharded "
+                        "run is the router of the others, which may still be serving")
     p.add_argument("--ready-file", help=argparse.SUPPRESS)  # written once the node serves (for the launcher)
 
 
@@ -53,8 +63,11 @@ def _size_limits(exp) -> dict[str, int]:
     return {"obs/*": obs, "tel/**": TELEMETRY_BYTES}
 
 
-def _open(args: argparse.Namespace, exp, rid: str):
-    """The coordinator's session: a mutual-TLS router with the run's ACL (``--tls``), or plain peers."""
+def _open(args: argparse.Namespace, exp, rid: str, shard=None, fleet: list[str] | None = None):
+    """The coordinator's session: a mutual-TLS router with the run's ACL (``--tls``), or plain peers; a shard
+    ``k >= 2``: a mutual-TLS client of shard 1 (``fleet``: every agent of the run, for the router's ACL)."""
+    if args.tls and shard is not None and not shard.router:
+        return _open_shard_client(args, exp, shard), None
     if not args.tls:
         # by hand, the coordinator listens on tcp/127.0.0.1:7447 unless told where (or given a config)
         return open_zenoh("coordinator", args, lease_s=exp.runtime.lease,
@@ -67,7 +80,7 @@ def _open(args: argparse.Namespace, exp, rid: str):
 
     rc = load_certs(args)
     rc = replace(rc, coordinator=own_key(args, rc.coordinator))
-    agents = [a.id for a in exp.agents]
+    agents = fleet or [a.id for a in exp.agents]
     listen = args.listen or [DEFAULT_TLS_ENDPOINT]
     tr = open_secure("coordinator", args,
                      lambda: security.router_settings(rid, rc, listen, agents, size_limits=_size_limits(exp),
@@ -76,6 +89,27 @@ def _open(args: argparse.Namespace, exp, rid: str):
     print(f"coordinator: mutual TLS on {', '.join(listen)} with the access-control list of run {rid} "
           f"(certificates {rc.dir})", flush=True)
     return tr, security.identities_from_certs(rc, agents).expected()
+
+
+def _open_shard_client(args: argparse.Namespace, exp, shard):
+    """Shard ``k >= 2``: a mutual-TLS client of shard 1's router as ``coordinator-s<k>``, whose certificate must name
+    exactly the agents it serves (else the router would drop what it sends them)."""
+    from cmda.commands.base import open_tls_client
+
+    def pick(rc):
+        files = rc.shards.get(shard.index)
+        if files is None:
+            raise CliError(f"--tls {rc.dir}: expected a certificate {shard.identity}.pem for shard {shard.spec}, got "
+                           f"shards {sorted(rc.shards)}")
+        if set(rc.shard_agents.get(shard.index, ())) != set(shard.agents):
+            raise CliError(f"--shard {shard.spec}: {shard.identity}.pem does not name this shard's agents "
+                           f"({len(shard.agents)}); make the certificates for this split (cmda certs --shards)")
+        return files, shard.identity
+
+    tr, connect, identity = open_tls_client(f"coordinator-{shard.name}", args, "a coordinator shard", pick,
+                                            open_timeout_s=30.0, lease_s=exp.runtime.lease)
+    print(f"coordinator: shard {shard.spec}: mutual TLS to {', '.join(connect)} as {identity}", flush=True)
+    return tr
 
 
 PREPARE_ALL = 20          # fleets up to this size are prepared whole before serving
@@ -88,22 +122,37 @@ def run(args: argparse.Namespace) -> int:
     from cmda.wire import keys
     from coordinator.node import CoordinatorNode
 
-    exp = load_experiment(args.scenario, args.seed)
+    shard, fleet = None, None
+    if args.shard:
+        from cmda.harness.shards import select
+        from cmda.scenario.errors import ScenarioError
+
+        try:
+            shard, fleet = select(args.scenario, args.shard)
+        except ScenarioError as exc:
+            raise CliError(str(exc)) from None
+        except ValueError as exc:
+            raise CliError(f"--shard: {exc}") from None
+    exp = load_experiment(args.scenario, args.seed, agents=list(shard.agents) if shard else None, flag="--shard")
     rid = run_id(args.run_id or exp.name)
     try:
         clock = make_clock(args.clock, exp.dt, exp.runtime.deadline, args.time_scale)
     except ValueError as exc:
         raise CliError(str(exc)) from None
     stop = stop_event()
-    tr, sessions = _open(args, exp, rid)
+    tr, sessions = _open(args, exp, rid, shard, fleet)
     try:
         try:
             downlinks = coordinator_downlinks(exp, args.replay_links)
         except FileNotFoundError as exc:
             raise CliError(str(exc)) from None
         node = CoordinatorNode(exp, tr, rid, clock=clock, adapt=not args.no_adapt, downlinks=downlinks,
-                               sessions=sessions, record_dir=Path(args.record_dir) if args.record_dir else None)
-        print(f"coordinator: run {rid}, serving {[a.id for a in exp.agents]} (incarnation {node.incarnation})"
+                               sessions=sessions, record_dir=Path(args.record_dir) if args.record_dir else None,
+                               **({"record_name": shard.record, "fleet": frozenset(fleet)} if shard else {}))
+        from cmda.scenario.ids import compact
+
+        print(f"coordinator: run {rid}, {'shard ' + shard.spec + ', ' if shard else ''}serving "
+              f"{compact([a.id for a in exp.agents])} (incarnation {node.incarnation})"
               + (", resuming: controllers are rebuilt from the agents' reports" if args.resume else ""), flush=True)
         if not args.resume:  # the governors and MPCs before the agents start: a first command never waits for them
             # (a large fleet: for PREPARE_BUDGET_S, the others while idle or at their join, issue #22)
@@ -118,6 +167,9 @@ def run(args: argparse.Namespace) -> int:
             node.save(Path(args.record_dir))
         for e in node.events:
             print(f"coordinator: {e['level']}: {e['text']}", flush=True)
+        if args.linger and node.done and not stop.is_set():
+            print("coordinator: its agents are done; routing for the others until stopped (--linger)", flush=True)
+            stop.wait()
     finally:
         tr.close()
     if node.failed:

@@ -47,6 +47,9 @@ def add_arguments(r: argparse.ArgumentParser) -> None:
     r.add_argument("--agents-per-process", type=int, metavar="N",
                    help="over Zenoh: host N agents per process on one Zenoh session (default: the scenario's "
                         "runtime.agents_per_process, auto: one each up to 16 agents, else 4 processes)")
+    r.add_argument("--shards", type=int, metavar="N",
+                   help="over Zenoh: N coordinator processes, each serving a slice of the agents, supervised as one "
+                        "run (default: the scenario's runtime.shards, 1; docs/deployment.md)")
     r.add_argument("--insecure", action="store_true",
                    help="over Zenoh: plain TCP peers, no certificates, no access control (default: an ephemeral CA, "
                         "mutual TLS and the run's access-control list; docs/security.md)")

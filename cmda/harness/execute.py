@@ -51,7 +51,7 @@ def execute(exp: Experiment, scenario_path: Path, work: Path, *, mode: str, tran
             replay_links: str | None = None, designs: Mapping[str, AgentDesign] | None = None,
             progress: Callable[[int], None] | None = None, poll: Callable[[], None] | None = None,
             keep_viewer: bool = False, insecure: bool = False, notebook: Any = None,
-            agents_per_process: int | None = None) -> ModeResult:
+            agents_per_process: int | None = None, shards: int | None = None) -> ModeResult:
     """Run ``mode`` of ``exp`` with its records in ``work/nodes``; raises :class:`RunFailed`.
 
     ``progress(k)`` is called with the number of steps every agent has completed (in-process:
@@ -98,7 +98,8 @@ def execute(exp: Experiment, scenario_path: Path, work: Path, *, mode: str, tran
                         viewer="save" if viewer == "notebook" else viewer, zenoh_config=zenoh_config,
                         seed=exp.seed, replay_links=replay_links, keep_viewer=keep_viewer, insecure=insecure,
                         restart=rt.restart, timeout=timeout,
-                        agents_per_process=agents_per_process or rt.agents_per_process)
+                        agents_per_process=agents_per_process or rt.agents_per_process,
+                        shards=shards or rt.shards)
         try:
             launch.run([a.id for a in exp.agents], on_progress=poll, on_step=progress)
         except LaunchFailed as exc:

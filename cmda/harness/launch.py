@@ -81,6 +81,7 @@ class Launch:
     insecure: bool = False    # plain TCP peers instead of mutual TLS + ACL
     restart: object | None = None  # the scenario's RestartPolicy (None: no restarts)
     agents_per_process: int | None = None  # None: auto (cmda.harness.packing)
+    shards: int = 1           # coordinator processes, each serving a slice of the agents (cmda.harness.shards)
     children: list[Child] = field(default_factory=list)
     restarted: list[dict] = field(default_factory=list)  # what the supervisor restarted (logs/launcher.json)
     keys: dict = field(default_factory=dict)  # identity -> private key PEM (in memory only, secured runs)
@@ -94,10 +95,12 @@ class Launch:
         return [sys.executable, "-m", "cmda.cli", *args]
 
     def build(self, agent_ids: list[str]) -> str:
-        from cmda.harness.packing import pack
+        from cmda.harness import shards as sh
         from cmda.scenario.ids import compact
 
-        groups = pack(agent_ids, self.agents_per_process)
+        shard_list = sh.split(agent_ids, self.shards)
+        placed = sh.groups(shard_list, self.agents_per_process)
+        groups = [g for _, g in placed]
         port = free_port()
         nodes = self.work / "nodes"
         logs = self.work / "logs"
@@ -113,7 +116,8 @@ class Launch:
             # observer identity of the dashboard exists only when a dashboard runs
             observers = ["launcher", *(["dashboard"] if self.viewer != "none" else [])]
             self.certs = write_run_certs(self.certs_dir, agent_ids, observers, days=2, keys=self.keys,
-                                         agent_hosts={g.host: g.agents for g in groups if g.host is not None})
+                                         agent_hosts={g.host: g.agents for g in groups if g.host is not None},
+                                         shard_agents={s.index: s.agents for s in shard_list[1:]})
             sec = ["--tls", str(self.certs_dir)]
             dash_sec = [*sec, "--observer", "dashboard"]
         common = ["--run-id", self.run_id, *sec]
@@ -130,11 +134,13 @@ class Launch:
         coord = self._cli("coordinator", str(self.scenario), *common, "--listen", endpoint, "--record-dir", str(nodes),
                           "--clock", self.clock, "--time-scale", str(self.time_scale),
                           "--ready-file", str(logs / "coordinator.ready"), *extra)
-        resume = [*coord, "--resume"]  # a restart: agents are there already, no dashboard to wait for
-        if awaiting:
-            coord += ["--await-dashboard", str(2 * AWAIT_DASHBOARD_S)]
-        self.children.append(Child("coordinator", coord, logs / "coordinator.log", restart_argv=resume,
-                                   key=self.keys.get("coordinator")))
+        for shard in shard_list:  # one coordinator, or one per shard: shard 1 listens, the others connect to it
+            argv = coord if self.shards == 1 else sh.shard_argv(coord, shard, logs)
+            resume = [*argv, "--resume"]  # a restart: agents are there already, no dashboard to wait for
+            if awaiting:
+                argv = [*argv, "--await-dashboard", str(2 * AWAIT_DASHBOARD_S)]
+            self.children.append(Child(shard.child, argv, logs / shard.log, restart_argv=resume,
+                                       key=self.keys.get(shard.identity)))
         if self.viewer != "none":
             rrd = self.work / "run.rrd"
             dash = self._cli("dashboard", "--run-id", self.run_id, "--connect", endpoint, "--viewer", self.viewer,
@@ -245,6 +251,9 @@ class Launch:
             # the coordinator first: it is the one that listens on `endpoint`
             coord = next(c for c in self.children if c.name == "coordinator")
             coord.start()
+            shards = [c for c in self.children if c.name.startswith("coordinator ")]  # cmda.harness.shards
+            for c in shards:  # at once: each prepares its own agents (a TLS client retries until the router listens)
+                c.start()
             # its ready file: it listens (a TLS client, unlike a peer, does not retry a port nobody listens on)
             ready = self.work / "logs" / "coordinator.ready"
             if not self._wait(ready.exists, COORDINATOR_UP_S, "the coordinator's ready file", coord, stop_requested):
@@ -254,6 +263,10 @@ class Launch:
             if not self._wait(tr.linked, COORDINATOR_UP_S, "the coordinator's Zenoh session", coord, stop_requested):
                 raise LaunchFailed(f"the coordinator did not come up on {endpoint} within {COORDINATOR_UP_S:g} s:\n"
                                    f"{coord.tail()}")
+            for c in shards:  # the other coordinator shards (they connect to the first): each has prepared its agents
+                ready = self.work / "logs" / f"{c.log.stem}.ready"
+                if not self._wait(ready.exists, COORDINATOR_UP_S, f"{c.name}'s ready file", c, stop_requested):
+                    raise LaunchFailed(f"{c.name} did not start serving within {COORDINATOR_UP_S:g} s:\n{c.tail()}")
             dash = next((c for c in self.children if c.name == "dashboard"), None)
             if dash is not None:
                 self._start_dashboard(dash, tr, stop_requested)
@@ -269,6 +282,8 @@ class Launch:
                     raise Interrupted(f"signal {stop_requested[0]}; stopped every process")
                 for c in nodes:
                     self._supervise(c)
+                if shards and coord.restart_at is None and all(c.poll() == 0 for c in nodes if c is not coord):
+                    shards = [] if coord.terminate() else shards  # once: the router lingers until the others are done
                 if all(c.poll() == 0 for c in nodes):
                     break
                 if time.monotonic() > t_end:

@@ -150,9 +150,11 @@ def merge_agent(nodes: Path, aid: str, dt: float, window_s: float | None = None,
     return arrays, meta
 
 
-def merge_coordinator(nodes: Path, dims: Mapping[str, tuple[int, int]]) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """The merged record of the coordinator over its incarnations (FileNotFoundError: none at all)."""
-    ps = load_pieces(nodes, "coordinator")
+def merge_coordinator(nodes: Path, dims: Mapping[str, tuple[int, int]],
+                      name: str = "coordinator") -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """The merged record of the coordinator (``name``: of one shard, cmda.harness.shards) over its incarnations
+    (FileNotFoundError: none at all)."""
+    ps = load_pieces(nodes, name)
     if not ps:
         raise FileNotFoundError(f"{nodes}: no coordinator record")
     rows: dict[str, np.ndarray] = {}

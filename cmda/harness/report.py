@@ -57,9 +57,10 @@ def load_nodes(nodes_dir: Path, exp: Experiment,
                time_scale: float = 1.0) -> tuple[dict[str, np.ndarray], dict[str, Any], dict[str, tuple]]:
     """The coordinator's and every agent's record, each merged over its pieces (:mod:`cmda.harness.pieces`);
     ``time_scale``: the realtime clock's (how long a step's window was open: ``deadline * dt / time_scale``)."""
-    from cmda.harness.pieces import merge_agent, merge_coordinator
+    from cmda.harness.pieces import merge_agent
+    from cmda.harness.shards import merge_coordinators
 
-    c_arr, c_meta = merge_coordinator(nodes_dir, {a.id: (a.model.d, a.model.m) for a in exp.agents})
+    c_arr, c_meta = merge_coordinators(nodes_dir, {a.id: (a.model.d, a.model.m) for a in exp.agents})
     agents = {}
     for a in exp.agents:
         got = merge_agent(nodes_dir, a.id, exp.dt, exp.runtime.deadline * exp.dt / time_scale, c_arr)
@@ -178,7 +179,8 @@ def build_metrics(exp: Experiment, mode: str, transport: str, clock: str, traj: 
                         "failed": c_meta.get("failed"), "restarts": int(c_meta.get("restarts", 0)),
                         "timed_out": bool(c_meta.get("timed_out", False)),
                         "ticks": c_meta.get("ticks"),  # serving in ticks: overloaded, late, deferred (issue #22)
-                        "agents": c_meta.get("agents", {}), "events": c_meta.get("events", [])},
+                        "agents": c_meta.get("agents", {}), "events": c_meta.get("events", []),
+                        **({"shards": c_meta["shards"]} if c_meta.get("shards") else {})},  # cmda.harness.shards
         "missing_agents": sorted(a.id for a in exp.agents if a.id not in agents),
     }
     for aid in agents:

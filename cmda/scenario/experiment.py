@@ -120,6 +120,7 @@ class RuntimePolicy:
     restart: RestartPolicy = RestartPolicy()
     plan_feedback: bool = True        # plan elements applied about their planned state (agent/buffer.py)
     agents_per_process: int | None = None  # cmda run: agents per agent process (None: auto, cmda.harness.packing)
+    shards: int = 1                   # cmda run: coordinator processes (cmda.harness.shards)
 
 
 @dataclass(frozen=True)

@@ -147,6 +147,16 @@ def parse_experiment(data: Any, source: str = "<scenario>", agents: str | Sequen
     return resolve(cfg, source, links, only)
 
 
+def scenario_agent_ids(path: str | Path) -> list[str]:
+    """Every agent id of a scenario file, in order, without resolving any agent (a coordinator shard picks its
+    slice from them: cmda.harness.shards)."""
+    data, source = read_scenario_data(path)
+    try:
+        return agent_ids(ScenarioCfg.model_validate(data))
+    except ValidationError as err:
+        raise _pydantic_error(source, err, data) from None
+
+
 def read_scenario_data(path: str | Path) -> tuple[Any, str]:
     """The parsed YAML of a scenario file and its display name (for variants built from it)."""
     p = Path(path)

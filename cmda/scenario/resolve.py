@@ -359,7 +359,7 @@ def resolve(cfg: ScenarioCfg, source: str, links: Any = None, only: Sequence[str
                             rt.lease, rt.run_timeout, rt.join_timeout, rt.rejoin_timeout,
                             RestartPolicy(rt.restart.max_restarts, rt.restart.backoff, rt.restart.backoff_max),
                             rt.plan_feedback,
-                            None if rt.agents_per_process == "auto" else int(rt.agents_per_process))
+                            None if rt.agents_per_process == "auto" else int(rt.agents_per_process), int(rt.shards))
     v = cfg.verdict
     verdict = VerdictPolicy(v.state_tolerance, v.divergence_margin, v.mpc_failure_rate, v.deadline_miss_rate,
                             v.degrade_on_lost)

@@ -309,6 +309,8 @@ class RuntimeCfg(_Strict):
     agents_per_process: Annotated[int, Field(ge=1, le=MAX_GENERATED_AGENTS)] | Literal["auto"] = Field(
         "auto", description="cmda run over Zenoh: agents hosted per agent process (one Zenoh session each); "
                             "auto: one per process up to 16 agents, else 4 processes (cmda.harness.packing)")
+    shards: int = Field(1, ge=1, le=64, description="cmda run over Zenoh: coordinator processes, each serving a "
+                        "contiguous slice of the agents, supervised as one run (cmda.harness.shards)")
 
     @model_validator(mode="after")
     def _consistent(self) -> "RuntimeCfg":

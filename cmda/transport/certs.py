@@ -9,6 +9,8 @@ The directory :func:`write_run_certs` makes (mode 0700; the layout :mod:`cmda.tr
                                  speaks for are in the certificate (HOSTED_AGENTS, signed by the CA), and the
                                  coordinator's access-control list gives it exactly their keys
     observer-<name>.pem / .key   one per observer (the dashboard, the launcher's progress watcher, ...)
+    coordinator-s<k>.pem / .key  shard k >= 2 of a sharded fleet (cmda.harness.shards): its agents in the
+                                 same extension as a host's; the ACL lets it command only them
     ca.key                       only with ``keep_ca_key``: by default the CA's private key is never
                                  written, so nobody can add a certificate to the run afterwards
 
@@ -39,6 +41,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID, ObjectIdentifier
 from cmda.scenario.ids import compact, expand
 from cmda.transport.security import (
     COORDINATOR,
+    SHARD_PREFIX,
     NodeFiles,
     RunCerts,
     agent_identity,
@@ -122,8 +125,10 @@ def host_agents(cert_path: str | os.PathLike[str]) -> tuple[str, ...]:
 
 
 def with_host_agents(rc: RunCerts) -> RunCerts:
-    """``rc`` with the agents of each host certificate read from it (:attr:`RunCerts.host_agents`)."""
-    return replace(rc, host_agents={h: host_agents(f.cert) for h, f in rc.hosts.items()})
+    """``rc`` with the agents of each host certificate read from it (:attr:`RunCerts.host_agents`), and of each
+    coordinator shard's (:attr:`RunCerts.shard_agents`: the same extension)."""
+    return replace(rc, host_agents={h: host_agents(f.cert) for h, f in rc.hosts.items()},
+                   shard_agents={k: host_agents(f.cert) for k, f in rc.shards.items()})
 
 
 def make_leaf(identity: str, ca_cert: x509.Certificate, ca_key: ec.EllipticCurvePrivateKey, *,
@@ -195,7 +200,8 @@ def write_node(dir: Path, identity: str, ca_cert: x509.Certificate, ca_key: ec.E
 def write_run_certs(dir: str | os.PathLike[str], agents: Iterable[str], observers: Iterable[str] = ("dashboard",), *,
                     hosts: Sequence[str] = (), days: float = DEFAULT_DAYS, keep_ca_key: bool = False,
                     keys: dict[str, bytes] | None = None,
-                    agent_hosts: Mapping[str, Sequence[str]] | None = None) -> RunCerts:
+                    agent_hosts: Mapping[str, Sequence[str]] | None = None,
+                    shard_agents: Mapping[int, Sequence[str]] | None = None) -> RunCerts:
     """Make ``dir`` (mode 0700) with a fresh CA and one certificate per node; existing files are replaced.
 
     ``keys`` (a dict): the private keys are put there (identity -> PEM) and never written (``cmda run``
@@ -206,6 +212,9 @@ def write_run_certs(dir: str | os.PathLike[str], agents: Iterable[str], observer
 
     ``agent_hosts`` (host name -> agent ids): one ``host-<name>`` certificate per host naming its agents;
     those agents get no certificate of their own (one identity per agent).
+
+    ``shard_agents`` (shard k >= 2 -> agent ids): one ``coordinator-s<k>`` certificate per coordinator shard
+    naming the agents it serves (shard 1 is the router, ``coordinator``).
     """
     d = Path(dir)
     agent_ids = [check_id(a, "agent id") for a in agents]
@@ -233,9 +242,13 @@ def write_run_certs(dir: str | os.PathLike[str], agents: Iterable[str], observer
     own = [a for a in agent_ids if a not in set(hosted)]
     host_files = {h: write_node(d, host_identity(h), ca_cert, ca_key, hosts=all_hosts, days=days, keys=keys,
                                 agents=ids) for h, ids in groups.items()}
+    shards = {int(k): list(ids) for k, ids in (shard_agents or {}).items()}
+    shard_files = {k: write_node(d, f"{SHARD_PREFIX}{k}", ca_cert, ca_key, hosts=all_hosts, days=days, keys=keys,
+                                 agents=ids) for k, ids in sorted(shards.items()) if k >= 2}
     return RunCerts(d, d / "ca.pem", node(COORDINATOR), {a: node(agent_identity(a)) for a in own},
                     {o: node(observer_identity(o)) for o in names}, host_files,
-                    {h: tuple(ids) for h, ids in groups.items()})
+                    {h: tuple(ids) for h, ids in groups.items()}, shard_files,
+                    {k: tuple(ids) for k, ids in shards.items() if k >= 2})
 
 
 def cert_identity(cert_path: str | os.PathLike[str]) -> str:

@@ -22,6 +22,10 @@ agents and observers are TLS clients (docs/security.md). Pure: no zenoh, no cryp
 
 :func:`on_link` classifies the sessions the router sees (``bound``, ``impostor``, ``unknown``) for the
 coordinator's log. Certificates are made by :mod:`cmda.transport.certs`; this module knows their layout.
+A coordinator shard's rules are in :mod:`cmda.transport.shard_acl`.
+
+Size: a little over 400 lines: the certificate layout, the identities and the ACL they make are one
+contract (each change to one is a change to the others), kept in one place on purpose.
 """
 
 from __future__ import annotations
@@ -40,6 +44,7 @@ COORDINATOR = "coordinator"          # the coordinator's identity (certificate C
 AGENT_PREFIX = "agent-"
 HOST_PREFIX = "host-"                # one session speaking for many agents (cmda agent --id a1-a500)
 OBSERVER_PREFIX = "observer-"
+SHARD_PREFIX = "coordinator-s"       # shard k >= 2 of a sharded fleet (cmda.harness.shards): coordinator-s<k>
 DEFAULT_LEASE_MS = 2000
 MAX_MESSAGE_BYTES = 1 << 20          # largest Zenoh message any secured node accepts (Zenoh's default: 1 GiB)
 DEFAULT_PORT = 7447
@@ -95,6 +100,9 @@ class RunCerts:
     hosts: Mapping[str, NodeFiles] = field(default_factory=dict)            # host name -> files
     host_agents: Mapping[str, tuple[str, ...]] = field(default_factory=dict)  # host name -> the agents it hosts
     # (read from each host certificate by cmda.transport.certs.host_agents: signed by the run's CA)
+    shards: Mapping[int, NodeFiles] = field(default_factory=dict)               # shard k >= 2 -> files
+    shard_agents: Mapping[int, tuple[str, ...]] = field(default_factory=dict)   # shard k -> the agents it serves
+    # (the same extension as a host's: cmda.transport.certs.with_host_agents reads both)
 
 
 def node_files(dir: Path, identity: str) -> NodeFiles:
@@ -112,7 +120,9 @@ def load_run_certs(dir: str | os.PathLike[str]) -> RunCerts:
     observers = {p.stem[len(OBSERVER_PREFIX):]: node_files(d, p.stem)
                  for p in sorted(d.glob(f"{OBSERVER_PREFIX}*.pem"))}
     hosts = {p.stem[len(HOST_PREFIX):]: node_files(d, p.stem) for p in sorted(d.glob(f"{HOST_PREFIX}*.pem"))}
-    return RunCerts(d, ca, node_files(d, COORDINATOR), agents, observers, hosts)
+    shards = {int(p.stem[len(SHARD_PREFIX):]): node_files(d, p.stem) for p in sorted(d.glob(f"{SHARD_PREFIX}*.pem"))
+              if p.stem[len(SHARD_PREFIX):].isdigit()}
+    return RunCerts(d, ca, node_files(d, COORDINATOR), agents, observers, hosts, shards=shards)
 
 
 def _key_settings(node: NodeFiles, role: str) -> dict[str, Any]:
@@ -164,11 +174,13 @@ class Identities:
     agents: Mapping[str, tuple[str, str]]                         # agent id -> (cn, zid): its own session
     observers: Mapping[str, tuple[str, str]] = field(default_factory=dict)
     hosts: Mapping[str, tuple[str, str, tuple[str, ...]]] = field(default_factory=dict)  # name -> (cn, zid, agents)
+    shards: Mapping[int, tuple[str, str, tuple[str, ...]]] = field(default_factory=dict)  # k -> (cn, zid, agents)
 
     def expected(self) -> dict[str, str]:
         """CN -> zid of every identity (for :class:`Sessions`)."""
         return dict((self.coordinator, *self.agents.values(), *self.observers.values(),
-                     *((cn, zid) for cn, zid, _ in self.hosts.values())))
+                     *((cn, zid) for cn, zid, _ in self.hosts.values()),
+                     *((cn, zid) for cn, zid, _ in self.shards.values())))
 
 
 def identities_from_certs(rc: RunCerts, agents: Iterable[str]) -> Identities:
@@ -193,9 +205,12 @@ def identities_from_certs(rc: RunCerts, agents: Iterable[str]) -> Identities:
     mine = set(agents)
     served = {h: tuple(a for a in ids if a in mine) for h, ids in sorted(rc.host_agents.items()) if h in rc.hosts}
     hosts = {h: (host_identity(h), zid_for_cert(rc.hosts[h].cert), ids) for h, ids in served.items() if ids}
+    shards = {k: (f"{SHARD_PREFIX}{k}", zid_for_cert(f.cert), tuple(a for a in rc.shard_agents.get(k, ()) if a in mine))
+              for k, f in sorted(rc.shards.items())}
     return Identities((COORDINATOR, zid_for_cert(rc.coordinator.cert)),
                       {a: (agent_identity(a), zid_for_cert(rc.agents[a].cert)) for a in agents if a not in owner},
-                      {o: (observer_identity(o), zid_for_cert(f.cert)) for o, f in rc.observers.items()}, hosts)
+                      {o: (observer_identity(o), zid_for_cert(f.cert)) for o, f in rc.observers.items()}, hosts,
+                      shards)
 
 
 def _k(run: str, *chunks: str) -> str:
@@ -251,6 +266,11 @@ def build_acl(run: str, ids: Identities) -> dict[str, Any]:
     for h in sorted(ids.hosts):
         cn, zid, hosted = ids.hosts[h]
         grant(f"host_{h}", cn, zid, speaks_for(hosted))
+    for k in sorted(ids.shards):  # a coordinator shard (cmda.harness.shards): a client serving exactly its agents
+        from cmda.transport.shard_acl import shard_rules
+
+        cn, zid, served = ids.shards[k]
+        grant(f"shard_{k}", cn, zid, shard_rules(run, served))
     for o in sorted(ids.observers):
         cn, zid = ids.observers[o]
         grant(f"observer_{o}", cn, zid, [
