@@ -53,8 +53,8 @@ def one(M: int, steps: int, per_process: int | None, work: Path, shards: int = 1
     from cmda.harness.shards import split
 
     exp = cmda.load(ROOT / "scenarios" / "swarm.yaml").replace(agents={"count": M})
-    if run_timeout is not None:
-        exp = exp.replace(runtime={"run_timeout": float(run_timeout)})
+    if run_timeout is not None:  # the joins may take the whole run too (join_timeout counts from the start)
+        exp = exp.replace(runtime={"run_timeout": float(run_timeout), "join_timeout": float(run_timeout)})
     scen = work / f"swarm-{M}.yaml"
     scen.write_text(exp.to_yaml())
     first: list[float] = []
@@ -65,9 +65,15 @@ def one(M: int, steps: int, per_process: int | None, work: Path, shards: int = 1
 
     t0 = time.monotonic()
     w0 = time.time()
-    res = execute(exp.resolved, scen, work / f"run-{M}", mode="adaptive", transport="zenoh", clock="realtime",
-                  time_scale=1.0, steps=steps, viewer="none", zenoh_config=None, progress=progress,
-                  agents_per_process=per_process, shards=shards)
+    from cmda.harness.inproc import RunFailed
+
+    try:
+        res = execute(exp.resolved, scen, work / f"run-{M}", mode="adaptive", transport="zenoh", clock="realtime",
+                      time_scale=1.0, steps=steps, viewer="none", zenoh_config=None, progress=progress,
+                      agents_per_process=per_process, shards=shards)
+    except RunFailed as exc:  # e.g. the launch's bound: what the run got to, from its logs and records
+        return {"M": M, "steps": steps, "shards": shards, "failed": str(exc).splitlines()[0][:300],
+                "wall_s": round(time.monotonic() - t0, 1), **_progress(work / f"run-{M}", exp.agent_ids, w0)}
     wall = time.monotonic() - t0
     ready = work / f"run-{M}" / "logs" / "coordinator.ready"
     dt = exp.dt
@@ -104,6 +110,25 @@ def one(M: int, steps: int, per_process: int | None, work: Path, shards: int = 1
             "rtt_ms_p50_median": float(np.median(rtt50)) if rtt50 else None,
             "rtt_ms_p99_median": float(np.median(rtt99)) if rtt99 else None,
             "verdict": res.metrics.get("verdict", {}).get("status"), "hosts": hosts}
+
+
+def _progress(run: Path, ids: list[str], w0: float) -> dict:
+    """A run that did not finish: when each coordinator was ready, how many agents joined or were given up, and
+    how far the agents got (their records' last step)."""
+    from cmda.records import read_piece
+
+    ready = {p.stem: round(p.stat().st_mtime - w0, 1) for p in sorted((run / "logs").glob("coordinator*.ready"))}
+    text = "".join(p.read_text(errors="replace") for p in (run / "logs").glob("coordinator*.log"))
+    last = []
+    for a in ids:
+        try:
+            rows = read_piece(run / "nodes" / f"agent-{a}.0.rec")[0]
+            last.append(int(rows["step"][-1]) if rows.get("step") is not None and len(rows["step"]) else -1)
+        except (OSError, ValueError, KeyError):
+            last.append(-1)
+    q = np.percentile(last, [0, 50, 100]) if last else [None] * 3
+    return {"coordinator_ready_s": ready, "joined": text.count(" joined at step"),
+            "given_up": text.count(" given up: "), "agent_last_step_min_median_max": [float(x) for x in q]}
 
 
 def main() -> None:

@@ -91,6 +91,9 @@ def _open(args: argparse.Namespace, exp, rid: str, shard=None, fleet: list[str] 
     return tr, security.identities_from_certs(rc, agents).expected()
 
 
+SHARD_OPEN_S = 120.0  # a shard k >= 2 waits this long for shard 1's router (started at once, it loads its own agents)
+
+
 def _open_shard_client(args: argparse.Namespace, exp, shard):
     """Shard ``k >= 2``: a mutual-TLS client of shard 1's router as ``coordinator-s<k>``, whose certificate must name
     exactly the agents it serves (else the router would drop what it sends them)."""
@@ -107,7 +110,7 @@ def _open_shard_client(args: argparse.Namespace, exp, shard):
         return files, shard.identity
 
     tr, connect, identity = open_tls_client(f"coordinator-{shard.name}", args, "a coordinator shard", pick,
-                                            open_timeout_s=30.0, lease_s=exp.runtime.lease)
+                                            open_timeout_s=SHARD_OPEN_S, lease_s=exp.runtime.lease)
     print(f"coordinator: shard {shard.spec}: mutual TLS to {', '.join(connect)} as {identity}", flush=True)
     return tr
 

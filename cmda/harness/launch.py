@@ -50,6 +50,8 @@ from cmda.harness.interrupt import CHILD_STOP_S, arm_hard_stop
 from cmda.transport.base import free_port
 
 COORDINATOR_UP_S = 60.0     # the coordinator's session links to ours (it imports, loads, listens)
+READY_S_PER_AGENT = 0.1     # ... and its ready file: this much more per agent it designs (issue #22: 1000 agents
+#                             take ~35 s of CPU to design, and shards design theirs at once on shared cores)
 DASHBOARD_READY_S = 30.0    # the dashboard writes its ready file (it waits for its own link first)
 DASHBOARD_TOKEN_S = 15.0    # then its liveliness token reaches us
 AWAIT_DASHBOARD_S = 10.0    # agents: --await-dashboard (the coordinator: twice that, or until an agent is there)
@@ -99,6 +101,7 @@ class Launch:
         from cmda.scenario.ids import compact
 
         shard_list = sh.split(agent_ids, self.shards)
+        self.ready_s = COORDINATOR_UP_S + READY_S_PER_AGENT * max(len(s.agents) for s in shard_list)
         placed = sh.groups(shard_list, self.agents_per_process)
         groups = [g for _, g in placed]
         port = free_port()
@@ -256,8 +259,8 @@ class Launch:
                 c.start()
             # its ready file: it listens (a TLS client, unlike a peer, does not retry a port nobody listens on)
             ready = self.work / "logs" / "coordinator.ready"
-            if not self._wait(ready.exists, COORDINATOR_UP_S, "the coordinator's ready file", coord, stop_requested):
-                raise LaunchFailed(f"the coordinator did not start serving within {COORDINATOR_UP_S:g} s:\n"
+            if not self._wait(ready.exists, self.ready_s, "the coordinator's ready file", coord, stop_requested):
+                raise LaunchFailed(f"the coordinator did not start serving within {self.ready_s:g} s:\n"
                                    f"{coord.tail()}")
             tr = self._session(endpoint)
             if not self._wait(tr.linked, COORDINATOR_UP_S, "the coordinator's Zenoh session", coord, stop_requested):
@@ -265,8 +268,8 @@ class Launch:
                                    f"{coord.tail()}")
             for c in shards:  # the other coordinator shards (they connect to the first): each has prepared its agents
                 ready = self.work / "logs" / f"{c.log.stem}.ready"
-                if not self._wait(ready.exists, COORDINATOR_UP_S, f"{c.name}'s ready file", c, stop_requested):
-                    raise LaunchFailed(f"{c.name} did not start serving within {COORDINATOR_UP_S:g} s:\n{c.tail()}")
+                if not self._wait(ready.exists, self.ready_s, f"{c.name}'s ready file", c, stop_requested):
+                    raise LaunchFailed(f"{c.name} did not start serving within {self.ready_s:g} s:\n{c.tail()}")
             dash = next((c for c in self.children if c.name == "dashboard"), None)
             if dash is not None:
                 self._start_dashboard(dash, tr, stop_requested)

@@ -9,6 +9,8 @@ to 1e-9. ``cmda dashboard --connect tcp/10.213.X.1:7447`` runs on host B too, st
 before the agents (which wait for it with ``--await-dashboard``): its run.rrd must hold every
 agent's data once per step, read back. The ``mtls`` case does the same secured, following
 docs/security.md §6: ``cmda certs --hosts 10.213.X.1``, ``--tls`` on every node, ``tls/`` endpoints.
+The sharded case (issue #22) splits a swarm over two coordinator shards, one per namespace, each
+with its agent host: the second shard and its agents are linked only through the first's router.
 
 Needs root (CAP_SYS_ADMIN and CAP_NET_ADMIN) and iproute2 (``ip``); skipped with the reason
 otherwise. Only the two namespaces and the veth pair this test creates are touched, and they
@@ -260,3 +262,89 @@ def test_coordinator_and_agents_in_separate_network_namespaces(netns_pair: Netns
     problems += _compare("coordinator", coordinator_arrays(dims, rows, static), ref.coordinator.arrays(),
                          skip=("solve_ms", "step_ms"))
     assert not problems, "the namespace run differs from the in-process run:\n" + "\n".join(problems)
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(240)
+def test_a_sharded_swarm_across_two_network_namespaces(netns_pair: NetnsPair, tmp_path: Path) -> None:
+    """Issue #22, beyond one machine: ``scenarios/swarm.yaml`` with 4 agents served by 2 coordinator shards,
+    secured. Host A runs shard 1 (the router, ``--listen``, ``--linger``) and agent host h1 (the agents of shard
+    1); host B runs shard 2 (``--connect`` to A, identity ``coordinator-s2``) and agent host h2 (the agents of
+    shard 2). Shard 2 and its agents reach each other only through A's router over the veth link. Every record
+    equals the unsharded in-process run to 1e-9."""
+    import json
+
+    import cmda
+    from cmda.harness.inproc import run_inproc
+    from cmda.harness.shards import merge_coordinators
+    from cmda.scenario.load import load_experiment
+
+    ns = netns_pair
+    scen = tmp_path / "swarm4.yaml"
+    scen.write_text(cmda.load(ROOT / "scenarios" / "swarm.yaml").replace(agents={"count": 4}).to_yaml())
+    run_id = f"netns-shards-{uuid.uuid4().hex[:8]}"
+    records, logs, certs = tmp_path / "records", tmp_path / "logs", tmp_path / "certs"
+    logs.mkdir()
+    cli = [sys.executable, "-m", "cmda.cli"]
+    made = subprocess.run([*cli, "certs", str(certs), "--agents", "a1-a4", "--hosts", ns.addr_a, "--shards", "2",
+                           "--host", "h1=a1-a2", "--host", "h2=a3-a4", "--observers", ""],
+                          capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert made.returncode == 0 and "coordinator-s2" in made.stdout, made.stdout + made.stderr
+    endpoint = f"tls/{ns.addr_a}:{PORT}"
+    sec = ["--tls", str(certs), "--run-id", run_id, "--record-dir", str(records)]
+    nodes: list[Node] = []
+    try:
+        router = Node("shard1", ns.exec_argv(ns.a, [*cli, "coordinator", str(scen), "--shard", "1/2", "--listen",
+                                                    endpoint, "--linger", *sec]), logs)
+        nodes.append(router)
+        t_end = time.monotonic() + 90
+        while "serving" not in router.log.read_text(errors="replace"):
+            assert router.proc.poll() is None and time.monotonic() < t_end, router.describe()
+            time.sleep(0.1)
+        shard2 = Node("shard2", ns.exec_argv(ns.b, [*cli, "coordinator", str(scen), "--shard", "2/2", "--connect",
+                                                    endpoint, *sec]), logs)
+        nodes.append(shard2)
+        while "serving" not in shard2.log.read_text(errors="replace"):
+            assert shard2.proc.poll() is None and time.monotonic() < t_end, shard2.describe()
+            time.sleep(0.1)
+        hosts = [Node(f"host-{h}", ns.exec_argv(where, [*cli, "agent", str(scen), "--id", ids, "--host", h,
+                                                        "--connect", endpoint, *sec, "--steps", str(STEPS),
+                                                        "--state-dir", str(tmp_path / "state"), "--wait", "90"]), logs)
+                 for h, ids, where in (("h1", "a1-a2", ns.a), ("h2", "a3-a4", ns.b))]
+        nodes += hosts
+        deadline = time.monotonic() + 150
+        rcs = {n.name: n.wait(deadline) for n in (*hosts, shard2)}
+        report = "\n".join(n.describe() for n in nodes)
+        assert all(rc == 0 for rc in rcs.values()), f"exit codes {rcs}\n{report}"
+        assert "routing for the others" in router.log.read_text(errors="replace"), router.describe()
+        router.proc.send_signal(signal.SIGTERM)  # it lingers (routes) until stopped
+        assert router.wait(time.monotonic() + 30) == 0, router.describe()
+    finally:
+        for n in nodes:
+            n.kill()
+    s2 = shard2.log.read_text(errors="replace")
+    assert "as coordinator-s2" in s2 and "serving a3-a4" in s2, s2
+    meta = json.loads((records / "coordinator-s1.0.json").read_text())
+    assert {"coordinator-s2", "host-h1", "host-h2"} <= set(meta["sessions"]["bound"]), meta["sessions"]
+    veth = ns.counters(ns.a, ns.veth_a)  # shard 2's commands and its agents' observations crossed it twice
+    assert veth["rx"] > 2 * 2 * STEPS * 600 and veth["tx"] > 2 * 2 * STEPS * 100, f"veth {ns.veth_a} counters {veth}"
+
+    from agent.engine import agent_arrays
+    from cmda.records import read_piece
+
+    exp = load_experiment(str(scen))
+    ref = run_inproc(exp, run_id, steps=STEPS)
+    problems = []
+    for agent in ref.agents:
+        got = agent_arrays(read_piece(records / f"agent-{agent.sender}.0.rec")[0], exp.dt)
+        assert got["u"].shape[0] == STEPS, f"agent {agent.sender}: {got['u'].shape[0]} steps recorded"
+        problems += _compare(f"agent-{agent.sender}", got, agent.arrays(), skip=("rtt_ms",))
+    arrays, _ = merge_coordinators(records, {a.id: (a.model.d, a.model.m) for a in exp.agents})
+    for aid, d in ((a.id, (a.model.d, a.model.m)) for a in exp.agents):
+        from coordinator.record import coordinator_arrays
+
+        want = {k: v for k, v in ref.coordinator.arrays().items() if k.startswith(f"{aid}/")}
+        got = {k: v for k, v in arrays.items() if k.startswith(f"{aid}/")}
+        assert coordinator_arrays({aid: d}, {}, {}).keys() <= got.keys()
+        problems += _compare(f"coordinator/{aid}", got, want, skip=("solve_ms", "step_ms"))
+    assert not problems, "the sharded namespace run differs from the in-process run:\n" + "\n".join(problems)
