@@ -56,22 +56,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _size_limits(exp) -> dict[str, int]:
     """Per-key payload bounds for the router: an observation (in its envelope) and a telemetry message."""
+    from cmda.wire.batches import MAX_BATCH, observation_batch_bytes
     from cmda.wire.validate import Shapes
 
-    obs = max(max(Shapes.envelope_bytes(s.observation_bytes), s.status_bytes)
-              for s in (Shapes(a.model.d, a.model.m, a.mpc.horizon) for a in exp.agents))
-    return {"obs/*": obs, "tel/**": TELEMETRY_BYTES}
+    shapes = [Shapes(a.model.d, a.model.m, a.mpc.horizon) for a in exp.agents]
+    obs = max(max(Shapes.envelope_bytes(s.observation_bytes), s.status_bytes) for s in shapes)
+    big = Shapes(max(s.d for s in shapes), max(s.m for s in shapes), max(s.horizon for s in shapes))
+    return {"obs/*": obs, "obsb/*": observation_batch_bytes(MAX_BATCH, big), "tel/**": TELEMETRY_BYTES}
 
 
 def _open(args: argparse.Namespace, exp, rid: str, shard=None, fleet: list[str] | None = None):
-    """The coordinator's session: a mutual-TLS router with the run's ACL (``--tls``), or plain peers; a shard
+    """The coordinator's session: a mutual-TLS router with the run's ACL (``--tls``), or plain peers; the
+    expected sessions and the hosts' agents (host -> the agents its certificate names; None: insecure). A shard
     ``k >= 2``: a mutual-TLS client of shard 1 (``fleet``: every agent of the run, for the router's ACL)."""
     if args.tls and shard is not None and not shard.router:
-        return _open_shard_client(args, exp, shard), None
+        return _open_shard_client(args, exp, shard)
     if not args.tls:
         # by hand, the coordinator listens on tcp/127.0.0.1:7447 unless told where (or given a config)
-        return open_zenoh("coordinator", args, lease_s=exp.runtime.lease,
-                          listen_default=None if (args.connect or args.zenoh_config) else [DEFAULT_ENDPOINT]), None
+        tr = open_zenoh("coordinator", args, lease_s=exp.runtime.lease,
+                        listen_default=None if (args.connect or args.zenoh_config) else [DEFAULT_ENDPOINT])
+        return tr, None, None
     from cmda.transport import security
 
     if args.connect:
@@ -88,7 +92,8 @@ def _open(args: argparse.Namespace, exp, rid: str, shard=None, fleet: list[str] 
                      what=security.COORDINATOR)
     print(f"coordinator: mutual TLS on {', '.join(listen)} with the access-control list of run {rid} "
           f"(certificates {rc.dir})", flush=True)
-    return tr, security.identities_from_certs(rc, agents).expected()
+    ids = security.identities_from_certs(rc, agents)
+    return tr, ids.expected(), {h: hosted for h, (_, _, hosted) in ids.hosts.items()}
 
 
 SHARD_OPEN_S = 120.0  # a shard k >= 2 waits this long for shard 1's router (started at once, it loads its own agents)
@@ -99,7 +104,10 @@ def _open_shard_client(args: argparse.Namespace, exp, shard):
     exactly the agents it serves (else the router would drop what it sends them)."""
     from cmda.commands.base import open_tls_client
 
+    hosts: dict[str, tuple[str, ...]] = {}
+
     def pick(rc):
+        hosts.update({h: a for h, a in rc.host_agents.items() if a and set(a) <= set(shard.agents)})  # its hosts
         files = rc.shards.get(shard.index)
         if files is None:
             raise CliError(f"--tls {rc.dir}: expected a certificate {shard.identity}.pem for shard {shard.spec}, got "
@@ -112,7 +120,7 @@ def _open_shard_client(args: argparse.Namespace, exp, shard):
     tr, connect, identity = open_tls_client(f"coordinator-{shard.name}", args, "a coordinator shard", pick,
                                             open_timeout_s=SHARD_OPEN_S, lease_s=exp.runtime.lease)
     print(f"coordinator: shard {shard.spec}: mutual TLS to {', '.join(connect)} as {identity}", flush=True)
-    return tr
+    return tr, None, hosts  # the router (shard 1) watches the sessions
 
 
 PREPARE_ALL = 20          # fleets up to this size are prepared whole before serving
@@ -143,7 +151,7 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CliError(str(exc)) from None
     stop = stop_event()
-    tr, sessions = _open(args, exp, rid, shard, fleet)
+    tr, sessions, hosts = _open(args, exp, rid, shard, fleet)
     try:
         try:
             downlinks = coordinator_downlinks(exp, args.replay_links)
@@ -151,6 +159,7 @@ def run(args: argparse.Namespace) -> int:
             raise CliError(str(exc)) from None
         node = CoordinatorNode(exp, tr, rid, clock=clock, adapt=not args.no_adapt, downlinks=downlinks,
                                sessions=sessions, record_dir=Path(args.record_dir) if args.record_dir else None,
+                               hosts=hosts,
                                **({"record_name": shard.record, "fleet": frozenset(fleet)} if shard else {}))
         from cmda.scenario.ids import compact
 

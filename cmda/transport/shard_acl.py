@@ -21,16 +21,19 @@ def _k(run: str, *chunks: str) -> str:
     return "/".join((ROOT, run, *chunks))
 
 
-def shard_rules(run: str, agents: Sequence[str]) -> list[tuple[str, Sequence[str], str, Sequence[str]]]:
+def shard_rules(run: str, agents: Sequence[str],
+                hosts: Sequence[str] = ()) -> list[tuple[str, Sequence[str], str, Sequence[str]]]:
     """What a coordinator shard's session may do: receive its agents' observations and liveliness, publish
-    their commands, design and link telemetry, and the coordinator's ticks, events and incarnation token."""
+    their commands, design and link telemetry, and the coordinator's ticks, events and incarnation token; with
+    ``hosts`` (those of its agents' hosts), their batches too: ``obsb/<host>`` in, ``cmdb/<host>`` out."""
     own = [k for a in agents
            for k in (_k(run, "cmd", a), _k(run, "tel", "design", a), _k(run, "tel", "link", f"{a}-down"))]
     shared = [_k(run, "tel", "coordinator", COORDINATOR), _k(run, "tel", "event", COORDINATOR)]
     return [
-        ("put", ["put"], "ingress", [*own, *shared]),
-        ("sub", ["declare_subscriber"], "ingress", [_k(run, "obs", "*")]),
-        ("rx", ["put"], "egress", [_k(run, "obs", a) for a in agents] or [_k(run, "obs", NOBODY)]),
+        ("put", ["put"], "ingress", [*own, *shared, *(_k(run, "cmdb", h) for h in hosts)]),
+        ("sub", ["declare_subscriber"], "ingress", [_k(run, "obs", "*"), _k(run, "obsb", "*")]),
+        ("rx", ["put"], "egress", [*(_k(run, "obs", a) for a in agents), *(_k(run, "obsb", h) for h in hosts)]
+         or [_k(run, "obs", NOBODY)]),
         ("token", ["liveliness_token"], "ingress", [_k(run, "alive", COORDINATOR, "*")]),
         ("watch", ["declare_liveliness_subscriber", "liveliness_query"], "ingress", [_k(run, "alive", "agent", "*")]),
         ("watch_rx", ["liveliness_token"], "egress", [_k(run, "alive", "agent", a) for a in agents]
