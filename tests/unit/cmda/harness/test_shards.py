@@ -49,7 +49,7 @@ def test_hosts_never_straddle_shards_and_are_numbered_across_them():
 def test_a_shard_certificate_names_its_agents_and_the_acl_lets_it_command_only_them(tmp_path):
     ids = [f"a{i}" for i in range(1, 7)]
     parts = sh.split(ids, 3)
-    rc = write_run_certs(tmp_path, ids, ["dashboard"], agent_hosts={"h1": ids[:3], "h2": ids[3:]},
+    rc = write_run_certs(tmp_path, ids, ["dashboard"], agent_hosts={"h1": ids[:2], "h2": ids[2:4], "h3": ids[4:]},
                          shard_agents={s.index: s.agents for s in parts[1:]})
     assert sorted(rc.shards) == [2, 3] and rc.shards[2].cert.name == "coordinator-s2.pem"
     loaded = with_host_agents(security.load_run_certs(tmp_path))
@@ -62,10 +62,11 @@ def test_a_shard_certificate_names_its_agents_and_the_acl_lets_it_command_only_t
     put = set(rules["shard_2_put"]["key_exprs"])
     assert {"cmda/run/cmd/a3", "cmda/run/cmd/a4", "cmda/run/tel/coordinator/coordinator"} <= put
     assert not [k for k in put if "/cmd/" in k and not k.endswith(("/a3", "/a4"))]  # no other agent's commands
-    assert set(rules["shard_2_rx"]["key_exprs"]) == {"cmda/run/obs/a3", "cmda/run/obs/a4"}
+    assert "cmda/run/cmdb/h2" in put and not [k for k in put if "/cmdb/" in k and not k.endswith("/h2")]
+    assert set(rules["shard_2_rx"]["key_exprs"]) == {"cmda/run/obs/a3", "cmda/run/obs/a4", "cmda/run/obsb/h2"}
     assert set(rules["shard_3_watch_rx"]["key_exprs"]) == {"cmda/run/alive/agent/a5", "cmda/run/alive/agent/a6"}
     # the hosts' rules are unchanged: a host receives commands of its agents only, whoever publishes them
-    assert set(rules["host_h2_rx"]["key_exprs"]) == {"cmda/run/cmd/a4", "cmda/run/cmd/a5", "cmda/run/cmd/a6"}
+    assert set(rules["host_h3_rx"]["key_exprs"]) == {"cmda/run/cmd/a5", "cmda/run/cmd/a6", "cmda/run/cmdb/h3"}
     subj = {s["id"]: s for s in acl["subjects"]}
     assert subj["s_shard_2"]["cert_common_names"] == ["coordinator-s2"]
 
