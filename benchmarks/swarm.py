@@ -2,6 +2,7 @@
 host processes (issue #22: many agents per process).
 
     python benchmarks/swarm.py --agents 100 1000 --steps 200 [--per-process N] [--out DIR]
+    python benchmarks/swarm.py --agents 3000 --shards 3 --no-baseline --run-timeout 480   # sharded (issue #22)
 
 Per ``M``: one secured run (mutual TLS + ACL, one ``host-<name>`` identity per host process), the
 scenario's packing (``auto``: 4 hosts above 16 agents) unless ``--per-process``, ``--clock realtime`` at
@@ -22,6 +23,11 @@ without the report and figures). Measured:
 
 ``--host-messages both`` (the default) runs each hosted ``M`` twice, without and with per-host batched
 messages (``runtime.host_messages``), the first the baseline of the second.
+
+``--shards N``: the fleet served by ``N`` coordinator processes (:mod:`cmda.harness.shards`; the row adds each
+shard's tick counters, the coordinator CPU is summed over the shards); ``--run-timeout S``: the scenario's
+``runtime.run_timeout`` and ``join_timeout`` (the launch's bound is then ``S + 120`` s): a bound on a run that
+cannot keep up, which still gives a row (how far it got, from its logs and records).
 
 The baseline in the same command is ``M = 10`` one process per agent (today's default for small ``M``).
 The result goes to ``runs/benchmarks/swarm.json`` (``--out``). Nothing here is asserted.
@@ -61,8 +67,8 @@ class _Sampler:
 
     @staticmethod
     def _role(cmd: list[str]) -> str | None:
-        if "coordinator" in cmd:
-            return "coordinator"
+        if "coordinator" in cmd:  # a shard: coordinator-k/N (summed into coordinator_cpu_s)
+            return "coordinator" + (f"-{cmd[cmd.index('--shard') + 1]}" if "--shard" in cmd else "")
         if "--host" in cmd:
             return "host-" + cmd[cmd.index("--host") + 1]
         if "--id" in cmd:
@@ -91,7 +97,7 @@ class _Sampler:
         self._stop.set()
         self._t.join(2)
         agents = {k: v for k, v in self.cpu.items() if k.startswith(("host-", "agent-"))}
-        return {"coordinator_cpu_s": round(self.cpu.get("coordinator", 0.0), 1),
+        return {"coordinator_cpu_s": round(sum(v for k, v in self.cpu.items() if k.startswith("coordinator")), 1),
                 "agent_processes_cpu_s": round(sum(agents.values()), 1),
                 "cpu_s": {k: round(v, 1) for k, v in sorted(self.cpu.items()) if not k.startswith("agent-")},
                 "peak_rss_mb": {k: round(v) for k, v in sorted(self.rss.items()) if not k.startswith("agent-")}
@@ -100,14 +106,18 @@ class _Sampler:
 
 
 def one(M: int, steps: int, per_process: int | None, work: Path, host_messages: bool = False,
-        clock: str = "realtime") -> dict:
+        clock: str = "realtime", shards: int = 1, run_timeout: float | None = None) -> dict:
     import cmda
     from cmda.harness import report
     from cmda.harness.execute import execute
-    from cmda.harness.packing import pack
+    from cmda.harness.inproc import RunFailed
+    from cmda.harness.shards import groups as shard_groups
+    from cmda.harness.shards import split
 
     exp = cmda.load(ROOT / "scenarios" / "swarm.yaml").replace(agents={"count": M},
                                                                runtime={"host_messages": host_messages})
+    if run_timeout is not None:  # the joins may take the whole run too (join_timeout counts from the start)
+        exp = exp.replace(runtime={"run_timeout": float(run_timeout), "join_timeout": float(run_timeout)})
     work.mkdir(parents=True, exist_ok=True)
     scen = work / f"swarm-{M}.yaml"
     scen.write_text(exp.to_yaml())
@@ -121,9 +131,13 @@ def one(M: int, steps: int, per_process: int | None, work: Path, host_messages: 
 
     t0 = time.monotonic()
     w0 = time.time()
-    res = execute(exp.resolved, scen, run, mode="adaptive", transport="zenoh", clock=clock,
-                  time_scale=1.0, steps=steps, viewer="none", zenoh_config=None, progress=progress,
-                  agents_per_process=per_process)
+    try:
+        res = execute(exp.resolved, scen, run, mode="adaptive", transport="zenoh", clock=clock,
+                      time_scale=1.0, steps=steps, viewer="none", zenoh_config=None, progress=progress,
+                      agents_per_process=per_process, shards=shards)
+    except RunFailed as exc:  # e.g. the launch's bound: what the run got to, from its logs and records
+        return {"M": M, "steps": steps, "shards": shards, "failed": str(exc).splitlines()[0][:300],
+                "wall_s": round(time.monotonic() - t0, 1), **sampler.stop(), **_progress(run, exp.agent_ids, w0)}
     wall = time.monotonic() - t0
     usage = sampler.stop()
     ready = run / "logs" / "coordinator.ready"
@@ -146,9 +160,13 @@ def one(M: int, steps: int, per_process: int | None, work: Path, host_messages: 
         m = re.search(r": (\{'agents'.*\})$", log.read_text(), re.M)
         if m:
             hosts.append(ast.literal_eval(m.group(1)))
-    groups = pack(exp.agent_ids, per_process or exp.resolved.runtime.agents_per_process)
+    groups = [g for _, g in shard_groups(split(exp.agent_ids, shards),
+                                         per_process or exp.resolved.runtime.agents_per_process)]
     cpu_total = usage["coordinator_cpu_s"] + usage["agent_processes_cpu_s"]
+    coord = res.metrics.get("coordinator", {})
     return {"M": M, "host_messages": host_messages, "clock": clock, "steps": steps, "processes": len(groups),
+            "shards": shards, "shard_ticks": {k: v.get("ticks") for k, v in (coord.get("shards") or {}).items()}
+            or None, "coordinator_restarts": coord.get("restarts"), "run_timeout_s": run_timeout,
             "cpu_us_per_agent_step": round(1e6 * cpu_total / (M * steps)),
             "coordinator_cpu_us_per_agent_step": round(1e6 * usage["coordinator_cpu_s"] / (M * steps)),
             "agents_per_process": max(len(g.agents) for g in groups), **usage,
@@ -162,12 +180,34 @@ def one(M: int, steps: int, per_process: int | None, work: Path, host_messages: 
             "verdict_reasons": (res.metrics.get("verdict", {}).get("reasons") or [])[:5], "hosts": hosts}
 
 
+def _progress(run: Path, ids: list[str], w0: float) -> dict:
+    """A run that did not finish: when each coordinator was ready, how many agents joined or were given up, and
+    how far the agents got (their records' last step)."""
+    from cmda.records import read_piece
+
+    ready = {p.stem: round(p.stat().st_mtime - w0, 1) for p in sorted((run / "logs").glob("coordinator*.ready"))}
+    text = "".join(p.read_text(errors="replace") for p in (run / "logs").glob("coordinator*.log"))
+    last = []
+    for a in ids:
+        try:
+            rows = read_piece(run / "nodes" / f"agent-{a}.0.rec")[0]
+            last.append(int(rows["step"][-1]) if rows.get("step") is not None and len(rows["step"]) else -1)
+        except (OSError, ValueError, KeyError):
+            last.append(-1)
+    q = np.percentile(last, [0, 50, 100]) if last else [None] * 3
+    return {"coordinator_ready_s": ready, "joined": text.count(" joined at step"),
+            "given_up": text.count(" given up: "), "agent_last_step_min_median_max": [float(x) for x in q]}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--agents", type=int, nargs="+", default=[100, 1000])
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--per-process", type=int, default=None, help="agents per host process (default: auto)")
     ap.add_argument("--no-baseline", action="store_true", help="skip M = 10, one process per agent")
+    ap.add_argument("--shards", type=int, default=1, help="coordinator processes of the hosted runs (default 1)")
+    ap.add_argument("--run-timeout", type=float, default=None, metavar="S",
+                    help="runtime.run_timeout and join_timeout of the scenario: bounds a run that cannot keep up")
     ap.add_argument("--marginal", type=int, default=None, metavar="STEPS",
                     help="also run each configuration with this few steps: the CPU per agent-step of the steps in "
                          "between (start-up excluded) is reported as marginal_cpu_us_per_agent_step")
@@ -185,9 +225,10 @@ def main() -> None:
         for M, per, h in plan:
             print(f"swarm: M = {M}, {'auto' if per is None else per} agents per process, {args.steps} {args.clock} "
                   f"steps{', host batches' if h else ''}", flush=True)
-            row = one(M, args.steps, per, Path(tmp), h, args.clock)
+            n = 1 if per == 1 and M == 10 else args.shards  # the baseline: one coordinator
+            row = one(M, args.steps, per, Path(tmp), h, args.clock, n, args.run_timeout)
             if args.marginal is not None and args.marginal < args.steps:
-                short = one(M, args.marginal, per, Path(tmp) / "short", h, args.clock)
+                short = one(M, args.marginal, per, Path(tmp) / "short", h, args.clock, n, args.run_timeout)
                 n = M * (args.steps - args.marginal)
                 for k, c in (("marginal_cpu_us_per_agent_step", None),
                              ("marginal_coordinator_cpu_us_per_agent_step", "coordinator_cpu_s")):

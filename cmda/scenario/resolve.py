@@ -361,7 +361,7 @@ def resolve(cfg: ScenarioCfg, source: str, links: Any = None, only: Sequence[str
                             RestartPolicy(rt.restart.max_restarts, rt.restart.backoff, rt.restart.backoff_max),
                             rt.plan_feedback,
                             None if rt.agents_per_process == "auto" else int(rt.agents_per_process),
-                            rt.host_messages)
+                            rt.host_messages, int(rt.shards))
     couplings = resolve_couplings(cfg.couplings, ids, {a.id: (a.model.d, a.model.m, bool(a.model.linear))
                                                        for a in agents}, source)
     v = cfg.verdict

@@ -316,6 +316,8 @@ class RuntimeCfg(_Strict):
     host_messages: bool = Field(False, description="a host of many agents sends their observations in one "
                                 "ObservationBatch per turn and gets one CommandBatch per coordinator tick "
                                 "(docs/protocol.md, host batches); false: one message per agent")
+    shards: int = Field(1, ge=1, le=64, description="cmda run over Zenoh: coordinator processes, each serving a "
+                        "contiguous slice of the agents, supervised as one run (cmda.harness.shards)")
 
     @model_validator(mode="after")
     def _consistent(self) -> "RuntimeCfg":
