@@ -17,7 +17,13 @@ ordered per incarnation. The agent node feeds every liveliness change of
   (``retired-incarnation``); if the old token comes back before that, it is followed again and
   its plan order continues;
 * within the followed incarnation ``plan_id`` must be strictly newer than the last accepted one
-  (``stale-plan``: duplicates of an emulated link land here too, so this reason is not an alarm).
+  (``stale-plan``: duplicates of an emulated link land here too, so this reason is not an alarm);
+* every command carries ``term``, the fencing token of the coordinators' lease (issue #26,
+  ``coordinator/lease.py``): a command of a term below the highest the gate has followed is dropped
+  (``fenced-term``), whoever sends it; a command of a *higher* term from a live, unretired incarnation is
+  adopted at once, even while the followed incarnation's token is alive (a standby has taken over from a
+  coordinator that stalled or that it cannot see), and the old incarnation is retired. Without a standby every
+  term is 0 and the rules above are the whole gate.
 
 Nothing here is authentication: the incarnation id is readable in the token key, so whoever may
 publish ``cmd/*`` can copy it; keeping publishers out is the ACL's job (docs/security.md).
@@ -36,7 +42,8 @@ RETIRED = "retired-incarnation"              # an incarnation followed earlier a
 GONE = "coordinator-gone"                    # the followed incarnation's token is gone
 STALE = "stale-plan"                         # plan_id not newer than the last accepted (duplicates too)
 BAD_TOKEN = "bad-token"                      # a coordinator token whose last chunk is no incarnation id
-REASONS = (BAD_INCARNATION, NO_TOKEN, FOREIGN, RETIRED, GONE, STALE, BAD_TOKEN)
+FENCED = "fenced-term"                       # a term below the highest followed (a superseded coordinator)
+REASONS = (BAD_INCARNATION, NO_TOKEN, FOREIGN, RETIRED, GONE, STALE, BAD_TOKEN, FENCED)
 
 
 @dataclass(frozen=True)
@@ -46,6 +53,7 @@ class Gate:
     alive: frozenset[str] = frozenset()      # incarnations whose token is alive right now
     retired: frozenset[str] = frozenset()    # followed once, then replaced: never again
     switches: int = 0                        # how many times another incarnation was adopted
+    term: int = 0                            # the highest lease term followed (the fencing token)
     drops: Mapping[str, int] = field(default_factory=dict)  # reason -> count
 
     @property
@@ -91,12 +99,25 @@ def on_token(g: Gate, incarnation: str | None, alive: bool) -> tuple[Gate, Token
     return g, TokenEvent(resumed=incarnation) if alive else TokenEvent(lost=incarnation)
 
 
-def on_command(g: Gate, incarnation: str, plan_id: int, *, well_formed: bool = True) -> tuple[Gate, Verdict]:
-    """Decide on one decoded command of ``incarnation`` (``well_formed``: its id has the incarnation format)."""
+def on_command(g: Gate, incarnation: str, plan_id: int, *, well_formed: bool = True,
+               term: int = 0) -> tuple[Gate, Verdict]:
+    """Decide on one decoded command of ``incarnation`` (``well_formed``: its id has the incarnation format)
+    carrying the lease term ``term``."""
     if not well_formed:
         return _count(g, BAD_INCARNATION), Verdict(BAD_INCARNATION)
     if incarnation in g.retired:
         return _count(g, RETIRED), Verdict(RETIRED)
+    if term < g.term:
+        return _count(g, FENCED), Verdict(FENCED)
+    if term > g.term:  # a newer lease: follow it now, whatever the followed incarnation's token says
+        if incarnation not in g.alive:
+            return _count(g, NO_TOKEN), Verdict(NO_TOKEN)
+        prev = g.current
+        old = prev if prev != incarnation else None
+        g = replace(g, current=incarnation, last_plan_id=int(plan_id), term=int(term),
+                    retired=g.retired | {old} if old is not None else g.retired,
+                    switches=g.switches + (old is not None))
+        return g, Verdict(ACCEPT, adopted=incarnation if prev != incarnation else None, replaced=old)
     if incarnation == g.current:
         if incarnation not in g.alive:
             return _count(g, GONE), Verdict(GONE)

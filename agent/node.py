@@ -91,6 +91,7 @@ class AgentNode(Contact, Records, Hosted, NodeBase):
         self._paced_at: float | None = None    # lockstep while lost: when the open window began (wall clock)
         self.coordinator_seen = threading.Event()  # set on the transport's thread when a coordinator token appears
         self.gate = gate.Gate()
+        self.served_by: list[list] = []  # [step, incarnation, term] each time another coordinator is followed
         self.shapes = validate.Shapes(spec.model.d, spec.model.m, spec.mpc.horizon)
         self._max_cmd = self.shapes.command_bytes
         self._max_env = max(validate.Shapes.envelope_bytes(self._max_cmd),
@@ -239,14 +240,18 @@ class AgentNode(Contact, Records, Hosted, NodeBase):
         except validate.DecodeError as exc:
             self.reject(validate.reason(exc), str(exc))
             return False
-        self.gate, v = gate.on_command(self.gate, cmd.incarnation, cmd.plan_id)
+        self.gate, v = gate.on_command(self.gate, cmd.incarnation, cmd.plan_id, term=cmd.term)
         if not v.accepted:
             self.reject(v.reason, f"a command of incarnation {cmd.incarnation} (plan {cmd.plan_id}); following "
                                   f"{self.gate.current or 'none'}", level="info" if v.reason == gate.STALE else "warn")
             return False
         if v.adopted:
-            was = f" instead of {v.replaced} (its token is gone)" if v.replaced else ""
+            why = f"a newer lease, term {cmd.term}" if cmd.term > 0 else "its token is gone"
+            was = f" instead of {v.replaced} ({why})" if v.replaced else ""
+            self.served_by.append([self.engine.step, v.adopted, int(cmd.term)])  # which coordinator from which step
             self.event("info", f"following coordinator incarnation {v.adopted}{was} at step {self.engine.step}")
+            if v.replaced and self._started:
+                self.publish_status()  # observers see the switch at its step (the dashboard: which coordinator)
         return True
 
     def _on_token(self, key: str, alive: bool) -> None:

@@ -67,7 +67,8 @@ class Records:
                 "nonfinite_inputs": c["nonfinite_inputs"],
                 "decode_errors": self.decode_errors, "rejected": dict(self.rejected),
                 "incarnation": {"followed": self.gate.current, "switches": self.gate.switches,
-                                "retired": sorted(self.gate.retired)},
+                                "retired": sorted(self.gate.retired), "term": self.gate.term,
+                                "served_by": list(self.served_by)},
                 "round_trip_ms": c["round_trip_ms"], "coordinator_lost": self.coordinator_lost,
                 "coordinator_losses": self.losses, "lost_s": round(self.lost_total + (
                     self._monotonic() - self.lost_since if self.lost_since is not None else 0.0), 3),

@@ -86,6 +86,8 @@ def new_incarnation() -> str:
 
 
 class CoordinatorNode(Membership, Serving, NodeBase):
+    term = 0  # the lease term its commands carry (coordinator/standby.py; 0: a run without standbys)
+
     def __init__(self, exp: Experiment, transport: Transport, run_id: str, *, clock: Clock | None = None,
                  adapt: bool = True, designs: dict[str, AgentDesign] | None = None,
                  downlinks: dict[str, Any] | None = None, incarnation: str | None = None,
@@ -121,7 +123,7 @@ class CoordinatorNode(Membership, Serving, NodeBase):
         transport.watch_liveliness(keys.all_alive(run_id, "agent"), self._on_agent_alive)
         if self.sessions is not None:
             transport.watch_sessions(self._on_session)
-        transport.declare_token(keys.coordinator_token(run_id, self.incarnation))
+        self._token = transport.declare_token(keys.coordinator_token(run_id, self.incarnation))
 
     def agent_waiting(self) -> bool:
         """Has anything come from an agent (not only session link events)? Asked before serving starts."""

@@ -172,7 +172,7 @@ class Serving:
         self._count_solve(aid, s, step, res)
         s.u_m = res.u_plan[0]
         cmd = Command(self.header(step), self.incarnation, step, step, res.u_plan, res.x_plan, p.x_ref, p.u_ref,
-                      res.ok, res.solve_ms, r.predicted)
+                      res.ok, res.solve_ms, r.predicted, self.term)
         data = codec.encode(cmd)
         link = self.downlinks.get(aid)
         if link is None:

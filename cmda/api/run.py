@@ -157,7 +157,8 @@ def run(experiment: Experiment, *, out: str | Path | None = None, transport: Tra
         clock: Clock = "lockstep", time_scale: float = 1.0, viewer: Viewer = "save",
         keep_viewer: bool | None = None, zenoh_config: str | None = None, replay_links: str | Path | None = None,
         quiet: bool = False, allow_degraded: bool = False, insecure: bool = False,
-        save: bool = True, agents: int | None = None, agents_per_process: int | None = None) -> Result | Comparison:
+        save: bool = True, agents: int | None = None, agents_per_process: int | None = None,
+        standby: int = 0) -> Result | Comparison:
     """Run an experiment, write its run folder and return its :class:`Result` (a :class:`Comparison` with
     ``compare=True``): what ``cmda run`` does, with the same arguments and defaults (``--time-scale`` is
     ``time_scale``, ``--no-adapt`` is ``adapt=False``).
@@ -182,7 +183,8 @@ def run(experiment: Experiment, *, out: str | Path | None = None, transport: Tra
     - ``agents``: ``M`` of a scenario whose agents are generated (``agents: {count: ...}``, e.g.
       scenarios/swarm.yaml); ``agents_per_process``: over Zenoh, agents hosted per process (default: the
       scenario's ``runtime.agents_per_process``, ``auto``: one each up to 16 agents, else 4 hosts;
-      cmda.harness.packing).
+      cmda.harness.packing);
+    - ``standby``: over Zenoh, hot-standby coordinators (issue #26, docs/reliability.md; secured runs only).
 
     Raises :class:`ArgumentError` (a ``ValueError``) for a bad argument and :class:`RunError` for a run
     that produced no result. A run that produced a result is returned whatever its verdict
@@ -195,14 +197,14 @@ def run(experiment: Experiment, *, out: str | Path | None = None, transport: Tra
     return _run(experiment, out=out, transport=transport, adapt=adapt, compare=compare, steps=steps, seed=seed,
                 clock=clock, time_scale=time_scale, viewer=viewer, keep_viewer=keep_viewer, zenoh_config=zenoh_config,
                 replay_links=replay_links, quiet=quiet, allow_degraded=allow_degraded, insecure=insecure, save=save,
-                live=None, agents=agents, agents_per_process=agents_per_process)
+                live=None, agents=agents, agents_per_process=agents_per_process, standby=standby)
 
 
 def _run(experiment: Experiment, *, out: str | Path | None, transport: str, adapt: bool, compare: bool,
          steps: int | None, seed: int | None, clock: str, time_scale: float, viewer: str, keep_viewer: bool | None,
          zenoh_config: str | None, replay_links: str | Path | None, quiet: bool, allow_degraded: bool,
          insecure: bool, save: bool, live: Mapping[str, Any] | None, agents: int | None = None,
-         agents_per_process: int | None = None) -> Result | Comparison:
+         agents_per_process: int | None = None, standby: int = 0) -> Result | Comparison:
     """:func:`run`; ``live``: per mode, the notebook viewer already shown (:func:`cmda.start`)."""
     from cmda.harness import assumptions, build
     from cmda.harness.execute import RunFailed, execute, replay_dir
@@ -213,6 +215,9 @@ def _run(experiment: Experiment, *, out: str | Path | None, transport: str, adap
               viewer=viewer, save=save)
     if agents is not None:
         experiment = _with_count(experiment, agents)
+    if int(standby) < 0 or (standby and (transport != "zenoh" or insecure)):
+        raise ArgumentError("standby", f"expected N >= 0 standbys of a secured run over Zenoh, got {standby} with "
+                                       f"transport {transport!r}{' and insecure' if insecure else ''}")
     if agents_per_process is not None and int(agents_per_process) < 1:
         raise ArgumentError("agents_per_process", f"expected >= 1, got {agents_per_process}")
     node_source = experiment
@@ -276,7 +281,7 @@ def _run(experiment: Experiment, *, out: str | Path | None, transport: str, adap
                                 time_scale=time_scale, steps=steps, viewer=viewer, zenoh_config=zenoh_config,
                                 replay_links=replay[mode], designs=designs, progress=None if quiet else update,
                                 poll=bar.poll, keep_viewer=keep, insecure=insecure,
-                                agents_per_process=agents_per_process,
+                                agents_per_process=agents_per_process, standby=int(standby),
                                 notebook=(live or {}).get(mode))
                 except BaseException:
                     bar.close(done=False)

@@ -30,6 +30,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="an agent host: one certificate host-NAME for the agents IDS (a1-a250,a7), which it hosts in "
                         "one process (cmda agent --id IDS --host NAME); repeatable; those agents get no certificate "
                         "of their own")
+    p.add_argument("--standby", type=int, default=0, metavar="N",
+                   help="a run with N hot-standby coordinators (docs/reliability.md): also router.pem and "
+                        "coordinator-1 .. coordinator-N")
     p.add_argument("--days", type=float, default=30.0, help="validity in days (default 30)")
     p.add_argument("--keep-ca-key", action="store_true",
                    help="also write ca.key (mode 0600), to add certificates later; by default it is discarded")
@@ -38,6 +41,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from cmda.scenario.ids import expand
     from cmda.transport.certs import DEFAULT_HOSTS, write_run_certs
+    from cmda.transport.failover import identities
 
     agents, observers, hosts = expand(args.agents), _names(args.observers), _names(args.hosts)
     if not agents:
@@ -48,17 +52,22 @@ def run(args: argparse.Namespace) -> int:
         if not sep or not name or not expand(ids):
             raise CliError(f"--host: expected NAME=IDS (e.g. h1=a1-a250), got {spec!r}")
         groups[name] = expand(ids)
+    if args.standby < 0:
+        raise CliError(f"--standby: expected N >= 0, got {args.standby}")
     if not args.days > 0:
         raise CliError(f"--days: expected > 0, got {args.days:g}")
+    extra = identities(args.standby)[1:] if args.standby else []
     try:
         rc = write_run_certs(Path(args.dir), agents, observers, hosts=hosts, days=args.days,
-                             keep_ca_key=args.keep_ca_key, agent_hosts=groups)
+                             keep_ca_key=args.keep_ca_key, agent_hosts=groups, extra=extra)
     except (OSError, ValueError) as exc:
         raise CliError(str(exc)) from None
     kept = "its private key is in ca.key (0600)" if args.keep_ca_key else "its private key was not kept"
     print(f"wrote {rc.ca} (the run's CA; {kept})")
     for n in (rc.coordinator, *rc.agents.values(), *rc.hosts.values(), *rc.observers.values()):
         print(f"  {n.identity:28s} {n.cert.name}  {n.key.name} (0600)")
+    for cn in extra:
+        print(f"  {cn:28s} {cn}.pem  {cn}.key (0600)")
     print(f"subjectAltName of every certificate: {', '.join(dict.fromkeys((*DEFAULT_HOSTS, *hosts)))}")
     print("copy ca.pem and a node's own .pem and .key to its host; never another node's key")
     return ExitCode.OK

@@ -42,6 +42,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--time-scale", type=float, default=1.0, metavar="S",
                    help="realtime: the agents' --time-scale (bounds the steps an observation may skip)")
     p.add_argument("--ready-file", help=argparse.SUPPRESS)  # written once the node serves (for the launcher)
+    g = p.add_argument_group("hot standby (issue #26, docs/reliability.md)")
+    g.add_argument("--standby", action="store_true",
+                   help="a hot standby: a client of --connect's router that solves for every agent without "
+                        "publishing, and takes over (a new term) when the active coordinator's token goes or its "
+                        "lease beats stop for --lease-s")
+    g.add_argument("--leased", action="store_true",
+                   help="the active coordinator of a run with standbys: a client of --connect's router, term 1")
+    g.add_argument("--router-only", action="store_true",
+                   help="only the run's router (identity 'router') for a run with standbys: the coordinators, the "
+                        "agents and the observers connect to it")
+    g.add_argument("--identity", metavar="CN",
+                   help="this coordinator's certificate in --tls DIR (default: coordinator, or coordinator-1 with "
+                        "--standby)")
+    g.add_argument("--standbys", type=int, default=1, metavar="N",
+                   help="--router-only: how many standby identities (coordinator-1 .. coordinator-N) the ACL admits")
+    g.add_argument("--lease-s", type=float, default=None, metavar="S",
+                   help="a standby takes over after S seconds without a lease beat (default 0.5)")
+    g.add_argument("--outage", action="append", default=[], metavar="WHAT@START-END", help=argparse.SUPPRESS)
+    # tests: a user-space partition of this coordinator from agent WHAT (or from the lease beats: 'lease')
 
 
 def _size_limits(exp) -> dict[str, int]:
@@ -82,6 +101,54 @@ PREPARE_ALL = 20          # fleets up to this size are prepared whole before ser
 PREPARE_BUDGET_S = 10.0   # larger ones for this long; then serving starts
 
 
+def _open_leased(args: argparse.Namespace, exp, rid: str):
+    """A coordinator of a run with standbys: a mutual-TLS client of the run's router, its own identity."""
+    from cmda.transport import failover, security
+
+    if not args.tls or not args.connect or args.listen:
+        raise CliError("--standby/--leased: expected --tls DIR and --connect tls/ROUTER:PORT (the run's router, "
+                       "cmda coordinator --router-only), no --listen")
+    rc = load_certs(args)
+    ident = args.identity or ("coordinator-1" if args.standby else security.COORDINATOR)
+    try:
+        me = own_key(args, failover.node(rc, ident))
+    except (OSError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+    tr = open_secure(ident, args, lambda: security.client_settings(rc.ca, me, args.connect, open_timeout_s=10,
+                                                                   lease_ms=int(round(exp.runtime.lease * 1000))),
+                     what=ident)
+    print(f"coordinator: {ident}, a client of the run's router on {', '.join(args.connect)}", flush=True)
+    return tr, ident
+
+
+def _router(args: argparse.Namespace, exp, rid: str) -> int:
+    """``--router-only``: the run's router and nothing else, until stopped."""
+    from cmda.transport import failover
+
+    if not args.tls:
+        raise CliError("--router-only: expected --tls DIR (a run with standbys is secured)")
+    rc = load_certs(args)
+    try:
+        me = own_key(args, failover.node(rc, failover.ROUTER))
+    except (OSError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+    listen = args.listen or [DEFAULT_TLS_ENDPOINT]
+    agents = [a.id for a in exp.agents]
+    stop = stop_event()
+    tr = open_secure("router", args, lambda: failover.router_only_settings(
+        rid, rc, me, listen, agents, args.standbys, size_limits=_size_limits(exp),
+        lease_ms=int(round(exp.runtime.lease * 1000))), what=failover.ROUTER)
+    print(f"coordinator: the router of run {rid} on {', '.join(listen)} (mutual TLS, ACL; coordinators "
+          f"{failover.identities(args.standbys)[:-1]} are its clients)", flush=True)
+    if args.ready_file:
+        Path(args.ready_file).write_text("router\n")
+    try:
+        stop.wait()
+    finally:
+        tr.close()
+    return ExitCode.OK
+
+
 def run(args: argparse.Namespace) -> int:
     from cmda.node.clock import make_clock
     from cmda.transport.emulated import coordinator_downlinks
@@ -94,15 +161,34 @@ def run(args: argparse.Namespace) -> int:
         clock = make_clock(args.clock, exp.dt, exp.runtime.deadline, args.time_scale)
     except ValueError as exc:
         raise CliError(str(exc)) from None
+    if args.router_only:
+        return _router(args, exp, rid)
+    leased = args.standby or args.leased
     stop = stop_event()
-    tr, sessions = _open(args, exp, rid)
+    if leased:
+        (tr, ident), sessions = _open_leased(args, exp, rid), None
+    else:
+        tr, sessions = _open(args, exp, rid)
     try:
         try:
             downlinks = coordinator_downlinks(exp, args.replay_links)
         except FileNotFoundError as exc:
             raise CliError(str(exc)) from None
-        node = CoordinatorNode(exp, tr, rid, clock=clock, adapt=not args.no_adapt, downlinks=downlinks,
-                               sessions=sessions, record_dir=Path(args.record_dir) if args.record_dir else None)
+        common = dict(clock=clock, adapt=not args.no_adapt, downlinks=downlinks, sessions=sessions,
+                      record_dir=Path(args.record_dir) if args.record_dir else None)
+        if leased:
+            from cmda.harness.standby import parse_outage
+            from coordinator.lease import LEASE_S
+            from coordinator.standby import LeasedCoordinator
+
+            try:
+                outages = [parse_outage(o) for o in args.outage]
+            except ValueError as exc:
+                raise CliError(str(exc)) from None
+            node = LeasedCoordinator(exp, tr, rid, standby=args.standby, name=ident, outages=outages,
+                                     lease_s=args.lease_s if args.lease_s is not None else LEASE_S, **common)
+        else:
+            node = CoordinatorNode(exp, tr, rid, **common)
         print(f"coordinator: run {rid}, serving {[a.id for a in exp.agents]} (incarnation {node.incarnation})"
               + (", resuming: controllers are rebuilt from the agents' reports" if args.resume else ""), flush=True)
         if not args.resume:  # the governors and MPCs before the agents start: a first command never waits for them
@@ -115,6 +201,7 @@ def run(args: argparse.Namespace) -> int:
                         "coordinator", stop, give_up=node.agent_waiting)
         node.run(stop)
         if args.record_dir:
+            Path(args.record_dir).mkdir(parents=True, exist_ok=True)
             node.save(Path(args.record_dir))
         for e in node.events:
             print(f"coordinator: {e['level']}: {e['text']}", flush=True)

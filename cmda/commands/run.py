@@ -47,6 +47,9 @@ def add_arguments(r: argparse.ArgumentParser) -> None:
     r.add_argument("--agents-per-process", type=int, metavar="N",
                    help="over Zenoh: host N agents per process on one Zenoh session (default: the scenario's "
                         "runtime.agents_per_process, auto: one each up to 16 agents, else 4 processes)")
+    r.add_argument("--standby", type=int, default=0, metavar="N",
+                   help="over Zenoh: N hot-standby coordinators that take over within one dt when the active one "
+                        "dies or stalls past its lease (a router of its own; docs/reliability.md)")
     r.add_argument("--insecure", action="store_true",
                    help="over Zenoh: plain TCP peers, no certificates, no access control (default: an ephemeral CA, "
                         "mutual TLS and the run's access-control list; docs/security.md)")

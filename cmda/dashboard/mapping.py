@@ -7,7 +7,8 @@ bounds), becomes :class:`ColumnBatch` es, one vector per quantity. :meth:`Teleme
 hands them out in order with the static presentation data (:class:`SeriesStyle`, :class:`Document`),
 the events (:class:`LogLine`) and agent set changes (:class:`Layout`). Entity paths:
 ``agents/<a>/<quantity>`` (from an agent's status: ``agents/<a>/lost_s``, seconds it has been without
-its coordinator, and ``agents/<a>/region``, where it stands in its fallback law's level sets),
+its coordinator, ``agents/<a>/region``, where it stands in its fallback law's level sets, and
+``agents/<a>/coordinator``, which coordinator incarnation it follows: 1, 2, ... in the order they appear),
 ``coordinator/<solve_ms|step_ms|failures>/<a>``,
 ``coordinator/active_agents``, ``links/<a>/<up|down>/<quantity>``, ``events`` (``<a>``:
 :func:`entity_name` of the payload's free string). No clock, no I/O: latency flushes are the
@@ -163,6 +164,7 @@ class TelemetryMapper:
         self._styled: set[str] = set()
         self._active_last_step = -1
         self._out: list[Output] = []
+        self._incarnations: dict[str, int] = {}  # coordinator incarnation -> 1, 2, ... in the order agents follow
 
     @property
     def agents(self) -> list[str]:
@@ -299,6 +301,11 @@ class TelemetryMapper:
         for f, label, v in (("lost_s", "lost [s]", m.lost_for), ("region", REGION_LABEL, m.region)):
             self._style_once(SeriesStyle(f"agents/{a}/{f}", "lines", label, widths=1.5))
             self._put(ColumnBatch(f"agents/{a}/{f}", steps, self._sim_time(steps, a), np.array([float(v)])))
+        if m.incarnation:  # which coordinator it follows (a status on every switch: issue #26, hot standbys)
+            n = self._incarnations.setdefault(m.incarnation, len(self._incarnations) + 1)
+            self._style_once(SeriesStyle(f"agents/{a}/coordinator", "lines", "coordinator followed (1st, 2nd, ...)",
+                                         widths=1.5))
+            self._put(ColumnBatch(f"agents/{a}/coordinator", steps, self._sim_time(steps, a), np.array([float(n)])))
 
     def _on_event(self, m: msg.Event) -> None:
         if self.build:

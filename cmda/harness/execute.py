@@ -51,7 +51,7 @@ def execute(exp: Experiment, scenario_path: Path, work: Path, *, mode: str, tran
             replay_links: str | None = None, designs: Mapping[str, AgentDesign] | None = None,
             progress: Callable[[int], None] | None = None, poll: Callable[[], None] | None = None,
             keep_viewer: bool = False, insecure: bool = False, notebook: Any = None,
-            agents_per_process: int | None = None) -> ModeResult:
+            agents_per_process: int | None = None, standby: int = 0) -> ModeResult:
     """Run ``mode`` of ``exp`` with its records in ``work/nodes``; raises :class:`RunFailed`.
 
     ``progress(k)`` is called with the number of steps every agent has completed (in-process:
@@ -98,7 +98,7 @@ def execute(exp: Experiment, scenario_path: Path, work: Path, *, mode: str, tran
                         viewer="save" if viewer == "notebook" else viewer, zenoh_config=zenoh_config,
                         seed=exp.seed, replay_links=replay_links, keep_viewer=keep_viewer, insecure=insecure,
                         restart=rt.restart, timeout=timeout,
-                        agents_per_process=agents_per_process or rt.agents_per_process)
+                        agents_per_process=agents_per_process or rt.agents_per_process, standby=standby)
         try:
             launch.run([a.id for a in exp.agents], on_progress=poll, on_step=progress)
         except LaunchFailed as exc:
@@ -110,8 +110,12 @@ def execute(exp: Experiment, scenario_path: Path, work: Path, *, mode: str, tran
         raise RunFailed(f"run failed: {c_meta['failed']}")
     traj = report.merge(exp, c_arr, agents)
     security = "in-process" if transport == "inproc" else ("insecure" if insecure else "mtls+acl")
-    met = report.build_metrics(exp, mode, transport, clock, traj, c_meta, agents,
-                               extra={"security": security, "restarts": restarts})
+    extra: dict[str, Any] = {"security": security, "restarts": restarts}
+    if standby:  # which coordinator served what, every take-over and its failover time (issue #26)
+        from cmda.harness.standby import standby_metrics
+
+        extra["standby"] = standby_metrics(nodes, agents, exp.dt)
+    met = report.build_metrics(exp, mode, transport, clock, traj, c_meta, agents, extra=extra)
     warnings: tuple[str, ...] = ()
     if viewer != "none":
         met["dashboard"], warnings = check_recording(dash_report, no_report, traj, c_arr, [a.id for a in exp.agents])

@@ -85,6 +85,7 @@ class Launch:
     restarted: list[dict] = field(default_factory=list)  # what the supervisor restarted (logs/launcher.json)
     keys: dict = field(default_factory=dict)  # identity -> private key PEM (in memory only, secured runs)
     certs: object | None = None  # the run's certificates (cmda.transport.security.RunCerts) when secured
+    standby: int = 0          # hot-standby coordinators (issue #26, cmda/harness/standby.py): a router of its own
 
     @property
     def certs_dir(self) -> Path:
@@ -112,8 +113,11 @@ class Launch:
             # the private keys stay in this process: each node gets its own on a pipe when it (re)starts; the
             # observer identity of the dashboard exists only when a dashboard runs
             observers = ["launcher", *(["dashboard"] if self.viewer != "none" else [])]
+            from cmda.transport.failover import identities
+
             self.certs = write_run_certs(self.certs_dir, agent_ids, observers, days=2, keys=self.keys,
-                                         agent_hosts={g.host: g.agents for g in groups if g.host is not None})
+                                         agent_hosts={g.host: g.agents for g in groups if g.host is not None},
+                                         extra=identities(self.standby)[1:] if self.standby else ())
             sec = ["--tls", str(self.certs_dir)]
             dash_sec = [*sec, "--observer", "dashboard"]
         common = ["--run-id", self.run_id, *sec]
@@ -131,6 +135,13 @@ class Launch:
                           "--clock", self.clock, "--time-scale", str(self.time_scale),
                           "--ready-file", str(logs / "coordinator.ready"), *extra)
         resume = [*coord, "--resume"]  # a restart: agents are there already, no dashboard to wait for
+        if self.standby:
+            from cmda.harness.standby import standby_children
+
+            if self.insecure:
+                raise LaunchFailed("--standby: expected a secured run (its router and coordinator identities are "
+                                   "the run's certificates); got --insecure")
+            coord, resume = standby_children(self, coord, endpoint, nodes, logs)
         if awaiting:
             coord += ["--await-dashboard", str(2 * AWAIT_DASHBOARD_S)]
         self.children.append(Child("coordinator", coord, logs / "coordinator.log", restart_argv=resume,
@@ -242,6 +253,10 @@ class Launch:
 
         old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
+            if self.standby:  # the run's router first: it listens on `endpoint` (cmda/harness/standby.py)
+                from cmda.harness.standby import start_group
+
+                start_group(self, "router", self._wait, stop_requested, COORDINATOR_UP_S, LaunchFailed)
             # the coordinator first: it is the one that listens on `endpoint`
             coord = next(c for c in self.children if c.name == "coordinator")
             coord.start()
@@ -254,6 +269,8 @@ class Launch:
             if not self._wait(tr.linked, COORDINATOR_UP_S, "the coordinator's Zenoh session", coord, stop_requested):
                 raise LaunchFailed(f"the coordinator did not come up on {endpoint} within {COORDINATOR_UP_S:g} s:\n"
                                    f"{coord.tail()}")
+            if self.standby:  # warm before the agents start
+                start_group(self, "standbys", self._wait, stop_requested, COORDINATOR_UP_S, LaunchFailed)
             dash = next((c for c in self.children if c.name == "dashboard"), None)
             if dash is not None:
                 self._start_dashboard(dash, tr, stop_requested)

@@ -195,7 +195,7 @@ def write_node(dir: Path, identity: str, ca_cert: x509.Certificate, ca_key: ec.E
 def write_run_certs(dir: str | os.PathLike[str], agents: Iterable[str], observers: Iterable[str] = ("dashboard",), *,
                     hosts: Sequence[str] = (), days: float = DEFAULT_DAYS, keep_ca_key: bool = False,
                     keys: dict[str, bytes] | None = None,
-                    agent_hosts: Mapping[str, Sequence[str]] | None = None) -> RunCerts:
+                    agent_hosts: Mapping[str, Sequence[str]] | None = None, extra: Sequence[str] = ()) -> RunCerts:
     """Make ``dir`` (mode 0700) with a fresh CA and one certificate per node; existing files are replaced.
 
     ``keys`` (a dict): the private keys are put there (identity -> PEM) and never written (``cmda run``
@@ -206,6 +206,9 @@ def write_run_certs(dir: str | os.PathLike[str], agents: Iterable[str], observer
 
     ``agent_hosts`` (host name -> agent ids): one ``host-<name>`` certificate per host naming its agents;
     those agents get no certificate of their own (one identity per agent).
+
+    ``extra``: more identities by CN (a run with hot standbys: ``router``, ``coordinator-1``, ...;
+    :mod:`cmda.transport.failover`), found by their file name.
     """
     d = Path(dir)
     agent_ids = [check_id(a, "agent id") for a in agents]
@@ -231,6 +234,8 @@ def write_run_certs(dir: str | os.PathLike[str], agents: Iterable[str], observer
         raise ValueError(f"agent hosts: expected each agent of {len(agent_ids)} in at most one host, got "
                          f"{ {h: compact(ids) for h, ids in groups.items()} }")
     own = [a for a in agent_ids if a not in set(hosted)]
+    for cn in extra:
+        node(check_id(cn, "identity"))
     host_files = {h: write_node(d, host_identity(h), ca_cert, ca_key, hosts=all_hosts, days=days, keys=keys,
                                 agents=ids) for h, ids in groups.items()}
     return RunCerts(d, d / "ca.pem", node(COORDINATOR), {a: node(agent_identity(a)) for a in own},

@@ -55,6 +55,17 @@ def incarnation_of(token_key: str) -> str | None:
     return last if is_incarnation(last) else None
 
 
+def lease(run: str, incarnation: str) -> str:
+    """A coordinator's lease beats (issue #26): ``cmda/<run>/lease/<incarnation>``."""
+    if not is_incarnation(incarnation):
+        raise ValueError(f"incarnation: expected 16 lowercase hex digits, got {incarnation!r}")
+    return f"{ROOT}/{_check(run, 'run id')}/lease/{incarnation}"
+
+
+def all_leases(run: str) -> str:
+    return f"{ROOT}/{_check(run, 'run id')}/lease/*"
+
+
 def all_obs(run: str) -> str:
     return f"{ROOT}/{_check(run, 'run id')}/obs/*"
 

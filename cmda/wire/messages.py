@@ -16,8 +16,9 @@ from typing import ClassVar
 
 import numpy as np
 
-PROTOCOL_VERSION = 2  # 2: Command.incarnation (the coordinator's incarnation id, issue #12); FallbackLaw and
-#                       AgentStatus were added within 2 (new types; a receiver drops a type it does not know)
+PROTOCOL_VERSION = 3  # 2: Command.incarnation (the coordinator's incarnation id, issue #12); FallbackLaw and
+#                       AgentStatus were added within 2 (new types; a receiver drops a type it does not know).
+#                       3: Command.term, the fencing token of a hot standby's lease (issue #26), and LeaseBeat
 
 
 @dataclass(frozen=True)
@@ -51,7 +52,9 @@ class Command:
 
     ``incarnation`` is the sending coordinator's incarnation id (16 hex digits, also the last chunk
     of its liveliness token ``cmda/<run>/alive/coordinator/<incarnation>``); ``plan_id`` is ordered
-    per incarnation (an agent follows one incarnation at a time: ``agent/gate.py``).
+    per incarnation (an agent follows one incarnation at a time: ``agent/gate.py``). ``term`` is the fencing
+    token of the coordinator's lease (issue #26, ``coordinator/lease.py``): 0 without a standby; a standby that
+    takes over commands with a higher term, and an agent refuses any term below the highest it has followed.
     """
 
     TYPE_ID: ClassVar[int] = 2
@@ -66,6 +69,7 @@ class Command:
     ok: bool             # False: the solver failed, this is the shifted previous plan
     solve_ms: float
     predicted: bool      # True: solved on a predicted state (observation missing)
+    term: int = 0        # the lease's fencing token (issue #26); last, so that older constructors still hold
 
 
 @dataclass(frozen=True)
@@ -269,7 +273,21 @@ class FinalAck:
     incarnation: str
 
 
+@dataclass(frozen=True)
+class LeaseBeat:
+    """Coordinator -> coordinators (``cmda/<run>/lease/<incarnation>``), every 50 ms while it commands (issue #26):
+    the lease of term ``term`` is held by ``incarnation``. A standby that hears none for the lease's duration,
+    or sees that incarnation's token go, takes the next term; a coordinator that hears a higher term than its
+    own stands down (``coordinator/lease.py``). ``step``: the newest step it has served (for the logs)."""
+
+    TYPE_ID: ClassVar[int] = 16
+    header: Header
+    incarnation: str
+    term: int
+    step: int
+
+
 MESSAGE_TYPES: tuple[type, ...] = (Observation, Command, AgentTelemetry, AgentInfo, DesignInfo,
                                    CoordinatorTelemetry, LinkTelemetry, Event, Envelope, FallbackLaw, AgentStatus,
-                                   FinalAck, CoordinatorTick)
+                                   FinalAck, CoordinatorTick, LeaseBeat)
 

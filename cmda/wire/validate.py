@@ -220,6 +220,8 @@ def check_command(cmd: Command, shapes: Shapes, *, window: Window = (None, None)
         raise BadValue(f"plan: expected plan_id == start_step == header step >= 0 and solve_ms >= 0, got "
                        f"plan_id {cmd.plan_id}, start_step {cmd.start_step} (header {cmd.header.step}), "
                        f"solve_ms {cmd.solve_ms}")
+    if cmd.term < 0:
+        raise BadValue(f"term: expected a fencing token >= 0, got {cmd.term}")
     _window("command", cmd.start_step, window)
     return cmd
 

@@ -33,7 +33,7 @@ import zenoh
 # ----------------------------------------------------------------------------------------- the wire, P§3-§4
 
 MAGIC = b"CM"                  # P§3: "CM", 0x43 0x4D
-PROTOCOL_VERSION = 2           # P§4 Header.version; P§11
+PROTOCOL_VERSION = 3           # P§4 Header.version; P§11
 OBSERVATION, COMMAND, FINAL_ACK = 1, 2, 12   # P§3 type ids
 COORDINATOR = "coordinator"    # P§4 Header.sender of the coordinator
 
@@ -126,7 +126,7 @@ def decode(data: bytes) -> tuple[int, dict] | None:
     if kind == COMMAND:
         c = dict(header=r.header(), incarnation=r.str(), plan_id=r.i64(), start_step=r.i64(), u_plan=r.array(),
                  x_plan=r.array(), x_ref=r.array(), u_ref=r.array(), ok=r.bool(), solve_ms=r.f64(),
-                 predicted=r.bool())
+                 predicted=r.bool(), term=r.i64())
     elif kind == FINAL_ACK:
         c = dict(header=r.header(), incarnation=r.str())
     else:

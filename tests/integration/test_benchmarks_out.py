@@ -15,7 +15,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-SCRIPTS = ["check_time.py", "codec.py", "coordinator_ticks.py", "dashboard_overhead.py", "limits.py", "memory.py",
+SCRIPTS = ["check_time.py", "codec.py", "coordinator_ticks.py", "dashboard_overhead.py", "failover.py", "limits.py",
+           "memory.py",
            "roundtrip.py", "sqp_quick.py", "swarm.py", "sweep.py", "throughput.py", "tls_overhead.py"]
 
 

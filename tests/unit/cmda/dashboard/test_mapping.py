@@ -291,3 +291,17 @@ def test_an_agents_status_becomes_lost_and_region_points() -> None:
     assert [float(b.values[0]) for b in by["agents/a1/region"]] == [2.0, 0.0]
     styles = [s.path for s in out if isinstance(s, SeriesStyle)]
     assert styles.count("agents/a1/lost_s") == 1 and mapper.samples["status"] == 2
+
+
+def test_an_agents_status_says_which_coordinator_it_follows() -> None:
+    """Hot standbys (issue #26): ``agents/<a>/coordinator`` is 1, 2, ... in the order the incarnations appear."""
+    mapper = TelemetryMapper(RUN)
+    for sender, step, inc in (("a1", 3, "a" * 16), ("a2", 4, "a" * 16), ("a1", 104, "b" * 16), ("a2", 110, "")):
+        assert mapper.add(msg.AgentStatus(msg.Header(msg.PROTOCOL_VERSION, RUN, sender, step, step, 0.0), 0, 0.0,
+                                          inc, True, 2, 0, np.zeros(2), -1, -1, np.zeros((20, 1)), 0, 0))
+    by = {}
+    for b in mapper.drain(force=True):
+        if isinstance(b, ColumnBatch):
+            by.setdefault(b.path, []).append((int(b.steps[0]), float(b.values[0])))
+    assert by["agents/a1/coordinator"] == [(3, 1.0), (104, 2.0)]
+    assert by["agents/a2/coordinator"] == [(4, 1.0)]  # following none: no point

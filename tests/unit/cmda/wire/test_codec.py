@@ -77,6 +77,7 @@ EXAMPLES += [
     msg.FinalAck(hdr(), "0123456789abcdef"),
     msg.CoordinatorTick(hdr(), "a1,a2,a3", np.array([4.0, 5.0, 4.0]), np.array([0.1, 0.2, float("nan")]),
                         np.ones(3), np.array([1.0, 0.0, 1.0]), np.zeros(3), np.array([0.0, 1.0, 2.0]), 3, 0.7, 1, 2, 5),
+    msg.LeaseBeat(hdr(), "0123456789abcdef", 3, 120),
 ]
 
 
@@ -140,7 +141,7 @@ def test_trailing_bytes_rejected(m):
         codec.decode(codec.encode(m) + b"\x00")
 
 
-@pytest.mark.parametrize("version", [0, 1, 3, -1, 2**40])
+@pytest.mark.parametrize("version", [0, 1, 2, -1, 2**40])
 def test_wrong_protocol_version(version):
     m = dataclasses.replace(EXAMPLES[0], header=hdr(version))
     with pytest.raises(codec.DecodeError, match="protocol version"):
