@@ -164,6 +164,12 @@ class LeasedCoordinator(CoordinatorNode):
             self.gated.cut = {w for w, a, b in self.outages if a <= t < b}
         self.lease, ch = lz.on_tick(self.lease, now)
         self._act(ch)
+        self.beat()
+
+    def beat(self) -> None:
+        """A lease beat, if we hold the lease and the last is BEAT_S old (also called while the process driver
+        has not started: waiting for the dashboard)."""
+        now = self._monotonic()
         if self.lease.active and now - self._beat_at >= lz.BEAT_S:
             self._beat_at = now
             step = max((s.last_step for s in self.served.values()), default=-1)
@@ -204,6 +210,8 @@ class LeasedCoordinator(CoordinatorNode):
             try:
                 cmd = codec.decode(data, Command)
             except codec.DecodeError:
+                continue
+            if keys.last_chunk(key) in self.gated.cut:
                 continue
             step = cmd.header.step
             self.tr.publish(key, codec.encode(dataclasses.replace(cmd, header=self.header(step),

@@ -197,8 +197,9 @@ def run(args: argparse.Namespace) -> int:
         if args.ready_file:
             Path(args.ready_file).write_text(f"{node.incarnation}\n")
         # before its first telemetry, but never while an agent waits (a message of an agent in the inbox)
+        beat = getattr(node, "beat", lambda: None)  # a leased coordinator keeps its lease while it waits
         await_dashboard(tr, keys.telemetry(rid, "coordinator", keys.COORDINATOR), args.await_dashboard,
-                        "coordinator", stop, give_up=node.agent_waiting)
+                        "coordinator", stop, give_up=lambda: beat() or node.agent_waiting())
         node.run(stop)
         if args.record_dir:
             Path(args.record_dir).mkdir(parents=True, exist_ok=True)

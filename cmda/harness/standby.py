@@ -53,7 +53,7 @@ def lease_reports(nodes: Path) -> list[dict[str, Any]]:
             continue
         lease = c.get("lease") if isinstance(c, dict) else None
         if isinstance(lease, dict):
-            out.append(lease)
+            out.append(lease | {"record": str(meta.parent.relative_to(nodes)) or "."})
     return out
 
 
@@ -92,7 +92,7 @@ def standby_metrics(nodes: Path, agents: dict[str, tuple], dt: float) -> dict[st
                           "fallback_steps": int(np.sum(src == 2)), "plan_steps": int(np.sum(src == 1)),
                           "refused": {k: v for k, v in meta.get("rejected", {}).items()
                                       if k in ("fenced-term", "foreign-incarnation", "retired-incarnation")}}
-    return {"coordinators": [{k: r.get(k) for k in ("name", "active", "term", "incarnation",
+    return {"coordinators": [{k: r.get(k) for k in ("name", "record", "active", "term", "incarnation",
                                                     "commands_sent_while_active")}
                              for r in reports],
             "takeovers": takeovers, "standdowns": [s | {"by": r["name"]} for r in reports
