@@ -152,6 +152,7 @@ def main() -> int:
     ap.add_argument("--docs", action="store_true", help="write the table into docs/reliability.md")
     add_out_argument(ap)
     args = ap.parse_args()
+    load0 = os.getloadavg()[0]
     with tempfile.TemporaryDirectory(prefix="cmda-failover-") as d:
         tmp = Path(d)
         ref = reference(tmp)
@@ -163,14 +164,15 @@ def main() -> int:
         r["max_dx"] = float(max(np.max(np.abs(x[a] - ref[a][:len(x[a])])) for a in AGENTS))
         print(json.dumps(r), flush=True)
     load = os.getloadavg()
-    text = table(rows, 50.0)
+    text = (f"Measured {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} on 2 shared cores, load {load0:.1f} at the "
+            f"start and {load[0]:.1f} at the end, by `benchmarks/failover.py --docs`.\n\n" + table(rows, 50.0))
     print(text)
     path = write_result(args.out, "failover", {"rows": rows, "load": load, "at_step": AT_STEP})
     print(f"wrote {path} (load {load[0]:.1f})")
     if args.docs:
         doc = DOC.read_text()
         i, j = doc.index(START) + len(START), doc.index(END)
-        DOC.write_text(doc[:i] + "\n" + text + f"\n\n(load {load[0]:.1f} on 2 shared cores)\n" + doc[j:])
+        DOC.write_text(doc[:i] + "\n" + text + "\n" + doc[j:])
     return 0
 
 

@@ -240,7 +240,8 @@ class FallbackLaw:
 class AgentStatus:
     """Agent -> coordinator (``obs/<id>``) and observers (``tel/status/<id>``): where the agent stands.
 
-    Sent when the agent starts, when a coordinator token appears or disappears, when what it applies
+    Sent when the agent starts, when a coordinator token appears or disappears, when it follows another
+    coordinator incarnation (issue #26), when what it applies
     changes source, and every second. ``join_step``/``join_x`` are the step and state its reference
     was (or will be) solved from: a restarted coordinator rebuilds the same governor reference from
     them and indexes it by the agent's step; ``plan_*`` is the plan the agent holds (its start step
