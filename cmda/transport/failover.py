@@ -62,9 +62,10 @@ def coordinator_grants(run: str, coordinators: Mapping[str, str]) -> dict[str, A
     """ACL rules, subjects and policies for coordinator identities (CN -> zid) that are clients of the router."""
     rules, subjects, policies = [], [], []
     spec = [
-        ("put", ["put"], "ingress", [_k(run, "cmd", "*"), _k(run, "tel", "**"), _k(run, "lease", "*")]),
-        ("rx", ["put"], "egress", [_k(run, "obs", "*"), _k(run, "lease", "*")]),
-        ("sub", ["declare_subscriber"], "ingress", [_k(run, "obs", "*"), _k(run, "lease", "*")]),
+        ("put", ["put"], "ingress", [_k(run, "cmd", "*"), _k(run, "cmdb", "*"), _k(run, "tel", "**"),
+                                     _k(run, "lease", "*")]),
+        ("rx", ["put"], "egress", [_k(run, "obs", "*"), _k(run, "obsb", "*"), _k(run, "lease", "*")]),
+        ("sub", ["declare_subscriber"], "ingress", [_k(run, "obs", "*"), _k(run, "obsb", "*"), _k(run, "lease", "*")]),
         ("token", ["liveliness_token"], "ingress", [_k(run, "alive", COORDINATOR, "*")]),
         ("watch", ["declare_liveliness_subscriber", "liveliness_query"], "ingress", [_k(run, "alive", "**")]),
         ("watch_rx", ["liveliness_token"], "egress", [_k(run, "alive", "**")]),
