@@ -35,6 +35,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--shards", type=int, default=1, metavar="N",
                    help="a fleet served by N coordinators (cmda coordinator --shard k/N): one certificate "
                         "coordinator-s<k> per shard k >= 2, naming its agents (--agents must be in scenario order)")
+    p.add_argument("--standby", type=int, default=0, metavar="N",
+                   help="a run with N hot-standby coordinators (docs/reliability.md): also router.pem and "
+                        "coordinator-1 .. coordinator-N")
     p.add_argument("--days", type=float, default=30.0, help="validity in days (default 30)")
     p.add_argument("--keep-ca-key", action="store_true",
                    help="also write ca.key (mode 0600), to add certificates later; by default it is discarded")
@@ -43,6 +46,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from cmda.scenario.ids import expand
     from cmda.transport.certs import DEFAULT_HOSTS, write_run_certs
+    from cmda.transport.failover import identities
 
     agents, observers, hosts = expand(args.agents), _names(args.observers), _names(args.hosts)
     if not agents:
@@ -53,6 +57,8 @@ def run(args: argparse.Namespace) -> int:
         if not sep or not name or not expand(ids):
             raise CliError(f"--host: expected NAME=IDS (e.g. h1=a1-a250), got {spec!r}")
         groups[name] = expand(ids)
+    if args.standby < 0:
+        raise CliError(f"--standby: expected N >= 0, got {args.standby}")
     if not args.days > 0:
         raise CliError(f"--days: expected > 0, got {args.days:g}")
     from cmda.harness.shards import split
@@ -61,15 +67,20 @@ def run(args: argparse.Namespace) -> int:
         shards = {s.index: s.agents for s in split(agents, args.shards)[1:]}
     except ValueError as exc:
         raise CliError(f"--shards: {exc}") from None
+    if shards and args.standby:
+        raise CliError("--shards with --standby: expected one of them (a sharded run has no standby yet)")
+    extra = identities(args.standby)[1:] if args.standby else []
     try:
         rc = write_run_certs(Path(args.dir), agents, observers, hosts=hosts, days=args.days,
-                             keep_ca_key=args.keep_ca_key, agent_hosts=groups, shard_agents=shards)
+                             keep_ca_key=args.keep_ca_key, agent_hosts=groups, shard_agents=shards, extra=extra)
     except (OSError, ValueError) as exc:
         raise CliError(str(exc)) from None
     kept = "its private key is in ca.key (0600)" if args.keep_ca_key else "its private key was not kept"
     print(f"wrote {rc.ca} (the run's CA; {kept})")
     for n in (rc.coordinator, *rc.shards.values(), *rc.agents.values(), *rc.hosts.values(), *rc.observers.values()):
         print(f"  {n.identity:28s} {n.cert.name}  {n.key.name} (0600)")
+    for cn in extra:
+        print(f"  {cn:28s} {cn}.pem  {cn}.key (0600)")
     print(f"subjectAltName of every certificate: {', '.join(dict.fromkeys((*DEFAULT_HOSTS, *hosts)))}")
     print("copy ca.pem and a node's own .pem and .key to its host; never another node's key")
     return ExitCode.OK

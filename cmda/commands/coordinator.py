@@ -52,6 +52,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="once its agents are done, keep the session open (route) until SIGTERM: shard 1 of a sharded "
                         "run is the router of the others, which may still be serving")
     p.add_argument("--ready-file", help=argparse.SUPPRESS)  # written once the node serves (for the launcher)
+    g = p.add_argument_group("hot standby (issue #26, docs/reliability.md)")
+    g.add_argument("--standby", action="store_true",
+                   help="a hot standby: a client of --connect's router that solves for every agent without "
+                        "publishing, and takes over (a new term) when the active coordinator's token goes or its "
+                        "lease beats stop for --lease-s")
+    g.add_argument("--leased", action="store_true",
+                   help="the active coordinator of a run with standbys: a client of --connect's router, term 1")
+    g.add_argument("--router-only", action="store_true",
+                   help="only the run's router (identity 'router') for a run with standbys: the coordinators, the "
+                        "agents and the observers connect to it")
+    g.add_argument("--identity", metavar="CN",
+                   help="this coordinator's certificate in --tls DIR (default: coordinator, or coordinator-1 with "
+                        "--standby)")
+    g.add_argument("--standbys", type=int, default=1, metavar="N",
+                   help="--router-only: how many standby identities (coordinator-1 .. coordinator-N) the ACL admits")
+    g.add_argument("--lease-s", type=float, default=None, metavar="S",
+                   help="a standby takes over after S seconds without a lease beat (default 0.5)")
+    g.add_argument("--outage", action="append", default=[], metavar="WHAT@START-END", help=argparse.SUPPRESS)
+    # tests: a user-space partition of this coordinator from agent WHAT (or from the lease beats: 'lease')
 
 
 def _size_limits(exp) -> dict[str, int]:
@@ -127,6 +146,55 @@ PREPARE_ALL = 20          # fleets up to this size are prepared whole before ser
 PREPARE_BUDGET_S = 10.0   # larger ones for this long; then serving starts
 
 
+def _open_leased(args: argparse.Namespace, exp, rid: str):
+    """A coordinator of a run with standbys: a mutual-TLS client of the run's router, its own identity."""
+    from cmda.transport import failover, security
+
+    if not args.tls or not args.connect or args.listen:
+        raise CliError("--standby/--leased: expected --tls DIR and --connect tls/ROUTER:PORT (the run's router, "
+                       "cmda coordinator --router-only), no --listen")
+    rc = load_certs(args)
+    ident = args.identity or ("coordinator-1" if args.standby else security.COORDINATOR)
+    try:
+        me = own_key(args, failover.node(rc, ident))
+    except (OSError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+    tr = open_secure(ident, args, lambda: security.client_settings(rc.ca, me, args.connect, open_timeout_s=10,
+                                                                   lease_ms=int(round(exp.runtime.lease * 1000))),
+                     what=ident)
+    print(f"coordinator: {ident}, a client of the run's router on {', '.join(args.connect)}", flush=True)
+    ids = security.identities_from_certs(rc, [a.id for a in exp.agents])
+    return tr, ident, {h: hosted for h, (_, _, hosted) in ids.hosts.items()}
+
+
+def _router(args: argparse.Namespace, exp, rid: str) -> int:
+    """``--router-only``: the run's router and nothing else, until stopped."""
+    from cmda.transport import failover
+
+    if not args.tls:
+        raise CliError("--router-only: expected --tls DIR (a run with standbys is secured)")
+    rc = load_certs(args)
+    try:
+        me = own_key(args, failover.node(rc, failover.ROUTER))
+    except (OSError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+    listen = args.listen or [DEFAULT_TLS_ENDPOINT]
+    agents = [a.id for a in exp.agents]
+    stop = stop_event()
+    tr = open_secure("router", args, lambda: failover.router_only_settings(
+        rid, rc, me, listen, agents, args.standbys, size_limits=_size_limits(exp),
+        lease_ms=int(round(exp.runtime.lease * 1000))), what=failover.ROUTER)
+    print(f"coordinator: the router of run {rid} on {', '.join(listen)} (mutual TLS, ACL; coordinators "
+          f"{failover.identities(args.standbys)[:-1]} are its clients)", flush=True)
+    if args.ready_file:
+        Path(args.ready_file).write_text("router\n")
+    try:
+        stop.wait()
+    finally:
+        tr.close()
+    return ExitCode.OK
+
+
 def run(args: argparse.Namespace) -> int:
     from cmda.node.clock import make_clock
     from cmda.transport.emulated import coordinator_downlinks
@@ -150,17 +218,38 @@ def run(args: argparse.Namespace) -> int:
         clock = make_clock(args.clock, exp.dt, exp.runtime.deadline, args.time_scale)
     except ValueError as exc:
         raise CliError(str(exc)) from None
+    if args.router_only:
+        return _router(args, exp, rid)
+    leased = args.standby or args.leased
     stop = stop_event()
-    tr, sessions, hosts = _open(args, exp, rid, shard, fleet)
+    if leased and shard:
+        raise CliError("--shard with --standby/--leased: expected one of them (a sharded run has no standby yet)")
+    if leased:
+        tr, ident, hosts = _open_leased(args, exp, rid)
+        sessions = None
+    else:
+        tr, sessions, hosts = _open(args, exp, rid, shard, fleet)
     try:
         try:
             downlinks = coordinator_downlinks(exp, args.replay_links)
         except FileNotFoundError as exc:
             raise CliError(str(exc)) from None
-        node = CoordinatorNode(exp, tr, rid, clock=clock, adapt=not args.no_adapt, downlinks=downlinks,
-                               sessions=sessions, record_dir=Path(args.record_dir) if args.record_dir else None,
-                               hosts=hosts,
-                               **({"record_name": shard.record, "fleet": frozenset(fleet)} if shard else {}))
+        common = dict(clock=clock, adapt=not args.no_adapt, downlinks=downlinks, sessions=sessions,
+                      record_dir=Path(args.record_dir) if args.record_dir else None, hosts=hosts)
+        if leased:
+            from cmda.harness.standby import parse_outage
+            from coordinator.lease import LEASE_S
+            from coordinator.standby import LeasedCoordinator
+
+            try:
+                outages = [parse_outage(o) for o in args.outage]
+            except ValueError as exc:
+                raise CliError(str(exc)) from None
+            node = LeasedCoordinator(exp, tr, rid, standby=args.standby, name=ident, outages=outages,
+                                     lease_s=args.lease_s if args.lease_s is not None else LEASE_S, **common)
+        else:
+            node = CoordinatorNode(exp, tr, rid, **common,
+                                   **({"record_name": shard.record, "fleet": frozenset(fleet)} if shard else {}))
         from cmda.scenario.ids import compact
 
         print(f"coordinator: run {rid}, {'shard ' + shard.spec + ', ' if shard else ''}serving "
@@ -172,10 +261,12 @@ def run(args: argparse.Namespace) -> int:
         if args.ready_file:
             Path(args.ready_file).write_text(f"{node.incarnation}\n")
         # before its first telemetry, but never while an agent waits (a message of an agent in the inbox)
+        beat = getattr(node, "beat", lambda: None)  # a leased coordinator keeps its lease while it waits
         await_dashboard(tr, keys.telemetry(rid, "coordinator", keys.COORDINATOR), args.await_dashboard,
-                        "coordinator", stop, give_up=node.agent_waiting)
+                        "coordinator", stop, give_up=lambda: beat() or node.agent_waiting())
         node.run(stop)
         if args.record_dir:
+            Path(args.record_dir).mkdir(parents=True, exist_ok=True)
             node.save(Path(args.record_dir))
         for e in node.events:
             print(f"coordinator: {e['level']}: {e['text']}", flush=True)

@@ -50,6 +50,9 @@ def add_arguments(r: argparse.ArgumentParser) -> None:
     r.add_argument("--shards", type=int, metavar="N",
                    help="over Zenoh: N coordinator processes, each serving a slice of the agents, supervised as one "
                         "run (default: the scenario's runtime.shards, 1; docs/deployment.md)")
+    r.add_argument("--standby", type=int, default=0, metavar="N",
+                   help="over Zenoh: N hot-standby coordinators that take over within one dt when the active one "
+                        "dies or stalls past its lease (a router of its own; docs/reliability.md)")
     r.add_argument("--insecure", action="store_true",
                    help="over Zenoh: plain TCP peers, no certificates, no access control (default: an ephemeral CA, "
                         "mutual TLS and the run's access-control list; docs/security.md)")

@@ -89,6 +89,7 @@ class Launch:
     restarted: list[dict] = field(default_factory=list)  # what the supervisor restarted (logs/launcher.json)
     keys: dict = field(default_factory=dict)  # identity -> private key PEM (in memory only, secured runs)
     certs: object | None = None  # the run's certificates (cmda.transport.security.RunCerts) when secured
+    standby: int = 0          # hot-standby coordinators (issue #26, cmda/harness/standby.py): a router of its own
 
     @property
     def certs_dir(self) -> Path:
@@ -119,9 +120,12 @@ class Launch:
             # the private keys stay in this process: each node gets its own on a pipe when it (re)starts; the
             # observer identity of the dashboard exists only when a dashboard runs
             observers = ["launcher", *(["dashboard"] if self.viewer != "none" else [])]
+            from cmda.transport.failover import identities
+
             self.certs = write_run_certs(self.certs_dir, agent_ids, observers, days=2, keys=self.keys,
                                          agent_hosts={g.host: g.agents for g in groups if g.host is not None},
-                                         shard_agents={s.index: s.agents for s in shard_list[1:]})
+                                         shard_agents={s.index: s.agents for s in shard_list[1:]},
+                                         extra=identities(self.standby)[1:] if self.standby else ())
             sec = ["--tls", str(self.certs_dir)]
             dash_sec = [*sec, "--observer", "dashboard"]
         common = ["--run-id", self.run_id, *sec]
@@ -138,13 +142,28 @@ class Launch:
         coord = self._cli("coordinator", str(self.scenario), *common, "--listen", endpoint, "--record-dir", str(nodes),
                           "--clock", self.clock, "--time-scale", str(self.time_scale),
                           "--ready-file", str(logs / "coordinator.ready"), *extra)
-        for shard in shard_list:  # one coordinator, or one per shard: shard 1 listens, the others connect to it
-            argv = coord if self.shards == 1 else sh.shard_argv(coord, shard, logs)
-            resume = [*argv, "--resume"]  # a restart: agents are there already, no dashboard to wait for
+        if self.standby:  # a router of its own, the leased coordinator and its standbys (cmda/harness/standby.py)
+            from cmda.harness.standby import standby_children
+
+            if self.insecure:
+                raise LaunchFailed("--standby: expected a secured run (its router and coordinator identities are "
+                                   "the run's certificates); got --insecure")
+            if self.shards != 1:
+                raise LaunchFailed(f"--standby with --shards {self.shards}: expected one of them (a sharded run has "
+                                   f"no standby yet)")
+            coord, resume = standby_children(self, coord, endpoint, nodes, logs)
             if awaiting:
-                argv = [*argv, "--await-dashboard", str(2 * AWAIT_DASHBOARD_S)]
-            self.children.append(Child(shard.child, argv, logs / shard.log, restart_argv=resume,
-                                       key=self.keys.get(shard.identity)))
+                coord += ["--await-dashboard", str(2 * AWAIT_DASHBOARD_S)]
+            self.children.append(Child("coordinator", coord, logs / "coordinator.log", restart_argv=resume,
+                                       key=self.keys.get("coordinator")))
+        else:
+            for shard in shard_list:  # one coordinator, or one per shard: shard 1 listens, the others connect to it
+                argv = coord if self.shards == 1 else sh.shard_argv(coord, shard, logs)
+                resume = [*argv, "--resume"]  # a restart: agents are there already, no dashboard to wait for
+                if awaiting:
+                    argv = [*argv, "--await-dashboard", str(2 * AWAIT_DASHBOARD_S)]
+                self.children.append(Child(shard.child, argv, logs / shard.log, restart_argv=resume,
+                                           key=self.keys.get(shard.identity)))
         if self.viewer != "none":
             rrd = self.work / "run.rrd"
             dash = self._cli("dashboard", "--run-id", self.run_id, "--connect", endpoint, "--viewer", self.viewer,
@@ -252,6 +271,10 @@ class Launch:
 
         old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
+            if self.standby:  # the run's router first: it listens on `endpoint` (cmda/harness/standby.py)
+                from cmda.harness.standby import start_group
+
+                start_group(self, "router", self._wait, stop_requested, COORDINATOR_UP_S, LaunchFailed)
             # the coordinator first: it is the one that listens on `endpoint`
             coord = next(c for c in self.children if c.name == "coordinator")
             coord.start()
@@ -271,6 +294,8 @@ class Launch:
                 ready = self.work / "logs" / f"{c.log.stem}.ready"
                 if not self._wait(ready.exists, self.ready_s, f"{c.name}'s ready file", c, stop_requested):
                     raise LaunchFailed(f"{c.name} did not start serving within {self.ready_s:g} s:\n{c.tail()}")
+            if self.standby:  # warm before the agents start
+                start_group(self, "standbys", self._wait, stop_requested, COORDINATOR_UP_S, LaunchFailed)
             dash = next((c for c in self.children if c.name == "dashboard"), None)
             if dash is not None:
                 self._start_dashboard(dash, tr, stop_requested)

@@ -201,7 +201,7 @@ def write_run_certs(dir: str | os.PathLike[str], agents: Iterable[str], observer
                     hosts: Sequence[str] = (), days: float = DEFAULT_DAYS, keep_ca_key: bool = False,
                     keys: dict[str, bytes] | None = None,
                     agent_hosts: Mapping[str, Sequence[str]] | None = None,
-                    shard_agents: Mapping[int, Sequence[str]] | None = None) -> RunCerts:
+                    shard_agents: Mapping[int, Sequence[str]] | None = None, extra: Sequence[str] = ()) -> RunCerts:
     """Make ``dir`` (mode 0700) with a fresh CA and one certificate per node; existing files are replaced.
 
     ``keys`` (a dict): the private keys are put there (identity -> PEM) and never written (``cmda run``
@@ -215,6 +215,8 @@ def write_run_certs(dir: str | os.PathLike[str], agents: Iterable[str], observer
 
     ``shard_agents`` (shard k >= 2 -> agent ids): one ``coordinator-s<k>`` certificate per coordinator shard
     naming the agents it serves (shard 1 is the router, ``coordinator``).
+    ``extra``: more identities by CN (a run with hot standbys: ``router``, ``coordinator-1``, ...;
+    :mod:`cmda.transport.failover`), found by their file name.
     """
     d = Path(dir)
     agent_ids = [check_id(a, "agent id") for a in agents]
@@ -240,6 +242,8 @@ def write_run_certs(dir: str | os.PathLike[str], agents: Iterable[str], observer
         raise ValueError(f"agent hosts: expected each agent of {len(agent_ids)} in at most one host, got "
                          f"{ {h: compact(ids) for h, ids in groups.items()} }")
     own = [a for a in agent_ids if a not in set(hosted)]
+    for cn in extra:
+        node(check_id(cn, "identity"))
     host_files = {h: write_node(d, host_identity(h), ca_cert, ca_key, hosts=all_hosts, days=days, keys=keys,
                                 agents=ids) for h, ids in groups.items()}
     shards = {int(k): list(ids) for k, ids in (shard_agents or {}).items()}

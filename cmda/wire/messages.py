@@ -16,8 +16,9 @@ from typing import ClassVar
 
 import numpy as np
 
-PROTOCOL_VERSION = 2  # 2: Command.incarnation (the coordinator's incarnation id, issue #12); FallbackLaw and
-#                       AgentStatus were added within 2 (new types; a receiver drops a type it does not know)
+PROTOCOL_VERSION = 3  # 2: Command.incarnation (the coordinator's incarnation id, issue #12); FallbackLaw and
+#                       AgentStatus were added within 2 (new types; a receiver drops a type it does not know).
+#                       3: Command.term, the fencing token of a hot standby's lease (issue #26), and LeaseBeat
 
 
 @dataclass(frozen=True)
@@ -51,7 +52,9 @@ class Command:
 
     ``incarnation`` is the sending coordinator's incarnation id (16 hex digits, also the last chunk
     of its liveliness token ``cmda/<run>/alive/coordinator/<incarnation>``); ``plan_id`` is ordered
-    per incarnation (an agent follows one incarnation at a time: ``agent/gate.py``).
+    per incarnation (an agent follows one incarnation at a time: ``agent/gate.py``). ``term`` is the fencing
+    token of the coordinator's lease (issue #26, ``coordinator/lease.py``): 0 without a standby; a standby that
+    takes over commands with a higher term, and an agent refuses any term below the highest it has followed.
     """
 
     TYPE_ID: ClassVar[int] = 2
@@ -66,6 +69,7 @@ class Command:
     ok: bool             # False: the solver failed, this is the shifted previous plan
     solve_ms: float
     predicted: bool      # True: solved on a predicted state (observation missing)
+    term: int = 0        # the lease's fencing token (issue #26); last, so that older constructors still hold
 
 
 @dataclass(frozen=True)
@@ -236,7 +240,8 @@ class FallbackLaw:
 class AgentStatus:
     """Agent -> coordinator (``obs/<id>``) and observers (``tel/status/<id>``): where the agent stands.
 
-    Sent when the agent starts, when a coordinator token appears or disappears, when what it applies
+    Sent when the agent starts, when a coordinator token appears or disappears, when it follows another
+    coordinator incarnation (issue #26), when what it applies
     changes source, and every second. ``join_step``/``join_x`` are the step and state its reference
     was (or will be) solved from: a restarted coordinator rebuilds the same governor reference from
     them and indexes it by the agent's step; ``plan_*`` is the plan the agent holds (its start step
@@ -331,6 +336,7 @@ class CommandBatch:
     ok: np.ndarray           # (k,) 0/1
     solve_ms: np.ndarray     # (k,)
     predicted: np.ndarray    # (k,) 0/1
+    term: int = 0            # the lease term of every row (version 3, issue #26: ``Command.term``)
 
     @staticmethod
     def of(header: Header, incarnation: str, agents: "list[str]", commands: "list[Command]") -> "CommandBatch":
@@ -340,7 +346,7 @@ class CommandBatch:
                             col(lambda v: v.start_step), np.stack([v.u_plan for v in c]),
                             np.stack([v.x_plan for v in c]), np.stack([v.x_ref for v in c]),
                             np.stack([v.u_ref for v in c]), col(lambda v: v.ok), col(lambda v: v.solve_ms),
-                            col(lambda v: v.predicted))
+                            col(lambda v: v.predicted), max((v.term for v in c), default=0))
 
     def rows(self) -> "tuple[tuple[str, Command], ...]":
         h = self.header
@@ -348,11 +354,25 @@ class CommandBatch:
         return tuple((a, Command(Header(h.version, h.run_id, h.sender, h.seq, int(self.start_steps[i]), h.send_time),
                                  self.incarnation, int(self.plan_ids[i]), int(self.start_steps[i]), self.u_plan[i],
                                  self.x_plan[i], self.x_ref[i], self.u_ref[i], bool(self.ok[i]),
-                                 float(self.solve_ms[i]), bool(self.predicted[i])))
+                                 float(self.solve_ms[i]), bool(self.predicted[i]), self.term))
                      for i, a in enumerate(ids))
+
+
+@dataclass(frozen=True)
+class LeaseBeat:
+    """Coordinator -> coordinators (``cmda/<run>/lease/<incarnation>``), every 50 ms while it commands (issue #26):
+    the lease of term ``term`` is held by ``incarnation``. A standby that hears none for the lease's duration,
+    or sees that incarnation's token go, takes the next term; a coordinator that hears a higher term than its
+    own stands down (``coordinator/lease.py``). ``step``: the newest step it has served (for the logs)."""
+
+    TYPE_ID: ClassVar[int] = 16
+    header: Header
+    incarnation: str
+    term: int
+    step: int
 
 
 MESSAGE_TYPES: tuple[type, ...] = (Observation, Command, AgentTelemetry, AgentInfo, DesignInfo,
                                    CoordinatorTelemetry, LinkTelemetry, Event, Envelope, FallbackLaw, AgentStatus,
-                                   FinalAck, CoordinatorTick, ObservationBatch, CommandBatch)
+                                   FinalAck, CoordinatorTick, ObservationBatch, CommandBatch, LeaseBeat)
 

@@ -82,6 +82,7 @@ EXAMPLES += [
                          np.zeros((2, 1)), np.array([1.0, -1.0]), np.array([0.0, 1.0])),
     msg.CommandBatch(hdr(), "0123456789abcdef", "a1", np.array([3.0]), np.array([3.0]), np.ones((1, 2, 1)),
                      np.ones((1, 3, 2)), np.zeros((1, 2)), np.zeros((1, 1)), np.ones(1), np.ones(1), np.zeros(1)),
+    msg.LeaseBeat(hdr(), "0123456789abcdef", 3, 120),
 ]
 
 
@@ -145,7 +146,7 @@ def test_trailing_bytes_rejected(m):
         codec.decode(codec.encode(m) + b"\x00")
 
 
-@pytest.mark.parametrize("version", [0, 1, 3, -1, 2**40])
+@pytest.mark.parametrize("version", [0, 1, 2, -1, 2**40])
 def test_wrong_protocol_version(version):
     m = dataclasses.replace(EXAMPLES[0], header=hdr(version))
     with pytest.raises(codec.DecodeError, match="protocol version"):
