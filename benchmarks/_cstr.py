@@ -24,8 +24,8 @@ and against exact IPOPT (tol 1e-10, several starts), per CSTR scenario, in 400-s
   warm-started from its own previous result: in how many steps its plan differs (max |du| > 1e-4)
   and whether it is then a better or a worse local solution (NLP objective).
 * Profile (a separate pass, the default's own loop): time in the generated C functions (model,
-  derivatives, condensing, line search), in DAQP, in the positivity check (LAPACK), in the IPOPT
-  retries, and the rest (Python), per iteration.
+  derivatives, condensing data, line search), in DAQP, in the condensed QP and positivity check
+  (hand-written C), in the IPOPT retries, and the rest (Python), per iteration.
 """
 
 from __future__ import annotations
@@ -245,15 +245,15 @@ def replay(log: list[tuple[int, np.ndarray, np.ndarray, Any]], options: dict[str
 
 def profile(scen: str, adapt: bool, steps: int, solver: str = "sqp") -> dict[str, Any]:
     """Where the default's time goes, on its own closed loop: the generated C functions (every call,
-    the per-iteration ones the SQP holds as ``_views`` included), DAQP, the positivity check and
-    inertia correction (LAPACK's Cholesky and eigenvalues), the IPOPT retries, the rest (Python)."""
+    the per-iteration ones the SQP holds as ``_views`` included), DAQP, the condensed QP with its
+    positivity check and inertia correction (:mod:`coordinator.mpc.sqp_c`), the IPOPT retries, the rest (Python)."""
     from coordinator.controller import scenario_mpc
 
     exp, a, des, ref = setup(scen)
     lost = outage_steps(exp)
     mpc = scenario_mpc(des, ref, solver=solver)
     sqp = mpc._sqp  # type: ignore[attr-defined]
-    keys = ("c_functions", "qp", "positivity", "ipopt")
+    keys = ("c_functions", "qp", "condense", "ipopt")
     acc = dict.fromkeys(keys, 0.0)
 
     def timed(f: Any, key: str):
@@ -268,7 +268,9 @@ def profile(scen: str, adapt: bool, steps: int, solver: str = "sqp") -> dict[str
     sqp._fn = {k: timed(f, "c_functions") for k, f in sqp._fn.items()}
     sqp._views = {k: timed(f, "c_functions") for k, f in sqp._views.items()}
     sqp._daqp = type("D", (), {"solve": staticmethod(timed(sqp._daqp.solve, "qp"))})()
-    sqp._positive = timed(sqp._positive, "positivity")
+    sqp._positive = timed(sqp._positive, "condense")  # the numpy path (non-finite data)
+    if sqp._condense is not None:  # the hand-written C: H = Z' M Z, h = Z' r, positivity, inertia correction
+        sqp._condense._f = timed(sqp._condense._f, "condense")
     if mpc._ipopt is not None:  # type: ignore[attr-defined]
         mpc._ipopt.solve = timed(mpc._ipopt.solve, "ipopt")  # type: ignore[attr-defined]
     st = loop_state(a, adapt)

@@ -137,15 +137,16 @@ def md_cstr(c: dict[str, Any]) -> list[str]:
         L.append(f"| {r['scenario']} {r['mode']} | " + " | ".join(cells) + " |")
     L += ["", "**Profile of the default (sqp), adaptive loops** (ms per SQP iteration, share of the solve time: "
           "the generated C functions (model, derivatives, condensing data, post-QP step and multipliers, line-search "
-          "trials, rollout), DAQP (its Python call included), the positivity check and inertia correction (LAPACK "
-          "Cholesky and eigenvalues), the IPOPT retries, the rest (Python: the condensed Hessian's two matrix "
-          "products, the filter logic, the retry rule and result)):", "",
-          "| scenario | iterations | ms / iteration | C functions | DAQP | positivity | IPOPT retries | Python |",
+          "trials, rollout), DAQP (its Python call included), the condensed QP H = Z' M Z with the positivity check "
+          "and inertia correction (hand-written C, coordinator/mpc/sqp_c.py), the IPOPT retries, the rest (Python: "
+          "the filter logic, array copies into the C buffers, the retry rule and result)):", "",
+          "| scenario | iterations | ms / iteration | C functions | DAQP | condensing + positivity | IPOPT retries "
+          "| Python |",
           "|---|---|---|---|---|---|---|---|"]
     for p in c["profile"]:
         sh = p["share"]
         L.append(f"| {p['scenario']} | {p['iterations']} | {p['ms_per_iteration']:.3f} | " + " | ".join(
-            f"{p[k + '_ms_per_iteration']:.3f} ({sh[k]:.0%})" for k in ("c_functions", "qp", "positivity", "ipopt",
+            f"{p[k + '_ms_per_iteration']:.3f} ({sh[k]:.0%})" for k in ("c_functions", "qp", "condense", "ipopt",
                                                                         "python")) + " |")
     if c.get("targets"):
         L += ["", "**Targets for the default (sqp)** (>= 50x do-mpc median, >= 10x p99, no failure, cost <= best "

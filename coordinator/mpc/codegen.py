@@ -152,6 +152,7 @@ class CompiledLibrary:
     path: Path
     rebuilt: bool  # True when this call ran the compiler (False: loaded from the cache)
     functions: dict[str, CFunction]
+    cdll: ctypes.CDLL | None = None  # the loaded library (the hand-written ``extra`` C's symbols)
 
     def __getitem__(self, name: str) -> CFunction:
         return self.functions[name]
@@ -182,11 +183,12 @@ def compile_source(name: str, src: str, *, cache: str | os.PathLike[str] | None 
 
 
 def compile_functions(name: str, functions: list[ca.Function], *, cache: str | os.PathLike[str] | None = None,
-                      flags: tuple[str, ...] = CFLAGS) -> CompiledLibrary:
-    """Generate C for ``functions``, compile (or reuse the cached build) and load it."""
-    so, rebuilt = compile_source(name, generate_source(name, functions), cache=cache, flags=flags)
+                      flags: tuple[str, ...] = CFLAGS, extra: str = "") -> CompiledLibrary:
+    """Generate C for ``functions``, compile (or reuse the cached build) and load it. ``extra``: hand-written
+    C appended to the generated source (in the cache key too); its symbols through ``CompiledLibrary.cdll``."""
+    so, rebuilt = compile_source(name, generate_source(name, functions) + extra, cache=cache, flags=flags)
     lib = ctypes.CDLL(str(so))
-    return CompiledLibrary(so, rebuilt, {f.name(): CFunction(lib, f) for f in functions})
+    return CompiledLibrary(so, rebuilt, {f.name(): CFunction(lib, f) for f in functions}, lib)
 
 
 def nlp_dependencies_source(name: str, solver: ca.Function) -> str:

@@ -41,6 +41,7 @@ import numpy as np
 from scipy.linalg.lapack import dpotrf as _dpotrf
 from scipy.linalg.lapack import dsyevr as _dsyevr
 
+from coordinator.mpc import sqp_c
 from coordinator.mpc.codegen import FAST, compile_functions
 from coordinator.mpc.sqp_functions import build_functions
 
@@ -87,15 +88,18 @@ class CondensedSQP:
         self.rebuilt = False
         fns = build_functions(F, d, m, N, Q, R, Qf_beta, exact=hessian == "exact")
         if compile:  # CodegenError propagates: the caller decides the fallback
-            lib = compile_functions("cmda_sqp", list(fns.values()), cache=cache, flags=FAST)
+            lib = compile_functions("cmda_sqp", list(fns.values()), cache=cache, flags=FAST, extra=sqp_c.SOURCE)
             self._fn = {k: lib[f"cmda_sqp_{k}"] for k in fns}
             qpo, post, trial = lib["cmda_sqp_qp"]._out, lib["cmda_sqp_post"], lib["cmda_sqp_trial"]
+            assert lib.cdll is not None
+            self._condense = sqp_c.Condense(lib.cdll, N, d, m, hessian == "exact", qpo[2], qpo[3], qpo[4])
             for i, j in enumerate((3, 6, 5, 2, 7)):  # post reads Zt, z0, g, M, A from the qp's own buffers
                 post.bind(i, qpo[j])
             trial.bind(2, post._out[0])               # and the line search dz from post's
             self._views = {k: lib[f"cmda_sqp_{k}"].views for k in ("qp", "post", "merit", "trial")}  # consumed at once
             self.cache_path, self.rebuilt = str(lib.path), lib.rebuilt
         else:
+            self._condense = None
             self._fn = {k: casadi_call(f) for k, f in fns.items()}
             self._views = {k: self._fn[k] for k in ("qp", "post", "merit", "trial")}
         n = N * m
@@ -114,6 +118,7 @@ class CondensedSQP:
         self.lam: np.ndarray | None = None    # multipliers of the dynamics at the last iterate (N, d)
         self.convexified = 0                  # QPs whose Hessian needed the eigenvalue clip
         self.corrected = False                # the last QP's Hessian needed it
+        self._hmax: float | None = None       # max |H_jj| of the QP just condensed in C (None: compute it)
 
     def forget(self) -> None:
         self.sense = self.lam = None
@@ -152,13 +157,42 @@ class CondensedSQP:
         Hs.flat[::H.shape[0] + 1] -= eps
         self.corrected = False
         if _dpotrf(Hs, lower=1, overwrite_a=1, clean=0)[1] != 0:  # not positive definite: inertia correction
-            self.convexified += 1
-            self.corrected = True
-            w, _, found, _, info = _dsyevr(H, compute_v=0, range="I", il=1, iu=1)  # the smallest eigenvalue only
-            w0 = float(w[0]) if info == 0 and found == 1 else float(np.linalg.eigvalsh(H)[0])
-            H = H.copy()
-            H.flat[::H.shape[0] + 1] += 2 * eps - w0
+            H = self._shift(H, eps)
         return H
+
+    def _shift(self, H: np.ndarray, eps: float) -> np.ndarray:
+        """``H + (2 eps - lambda_min(H)) I`` (the inertia correction of :meth:`_positive`)."""
+        self.convexified += 1
+        self.corrected = True
+        w, _, found, _, info = _dsyevr(H, compute_v=0, range="I", il=1, iu=1)  # the smallest eigenvalue only
+        w0 = float(w[0]) if info == 0 and found == 1 else float(np.linalg.eigvalsh(H)[0])
+        H = H.copy()
+        H.flat[::H.shape[0] + 1] += 2 * eps - w0
+        return H
+
+    def _condensed(self, M, Zt, r, Uw, lo_b, hi_b) -> tuple[np.ndarray, np.ndarray]:
+        """The condensed QP ``(H, h)`` at ``Uw``, made positive definite (``exact``): one C call
+        (:mod:`coordinator.mpc.sqp_c`), or numpy where it is not compiled or sees non-finite values."""
+        cond = self._condense
+        if cond is not None:
+            code = cond(Uw)
+            if code != 2:  # 1: not positive definite, shifted by its smallest eigenvalue (in C)
+                self.corrected = code == 1
+                self.convexified += code == 1
+                self._hmax = float(cond.info[1])
+                return cond.H, cond.h
+        self._hmax = None
+        N, m, z = self.N, self.m, self.d + self.m
+        n = N * m
+        Zf = Zt.reshape(z * (N + 1), n)  # the condensed QP: H = Z' M Z, h = Z' r
+        H = Zf.T @ (M.reshape(N + 1, z, z) @ Zf.reshape(N + 1, z, n)).reshape(-1, n)
+        H = 0.5 * (H + H.T)
+        h = Zf.T @ r
+        if self.hessian == "exact":
+            hm = h.reshape(N, m)
+            binding = ((Uw <= lo_b) & (hm > 0)) | ((Uw >= hi_b) & (hm < 0))
+            H = self._positive(H, binding.reshape(-1))
+        return H, h
 
     def qp_step(self, H: np.ndarray, h: np.ndarray, Uw: np.ndarray, lo: np.ndarray, hi: np.ndarray, warm):
         """``min dU' H dU / 2 + h' dU`` over ``lo <= Uw + dU <= hi``, exactly; returns ``(dU, status, it)``.
@@ -169,7 +203,9 @@ class CondensedSQP:
         ub = (hi - Uw).reshape(-1)
         if self.qp == "daqp":
             sense = warm if warm is not None else np.zeros(n, dtype=np.int32)
-            sc = 1.0 / max(float(np.abs(H.diagonal()).max()), 1e-300)  # DAQP's tolerances are absolute
+            hmax = self._hmax if self._hmax is not None else float(np.abs(H.diagonal()).max())
+            self._hmax = None
+            sc = 1.0 / max(hmax, 1e-300)  # DAQP's tolerances are absolute
             dU, _, flag, info = self._daqp.solve(sc * H, sc * h, self._A0, ub, lb, sense)
             okq, st, it = flag >= 1, f"daqp {flag}", int(info["iterations"])
             if okq:
@@ -205,7 +241,7 @@ class CondensedSQP:
         stop at the first iteration that ends past it, ``ok`` True, status ``... time budget``. Both
         return the current inputs with their rollout as the nodes. Returns ``(U, X, status, it, ok)``."""
         N, d, m = self.N, self.d, self.m
-        n, z = N * m, d + m
+        z = d + m
         qpf, post, trial = self._views["qp"], self._views["post"], self._views["trial"]
         Uw = np.clip(U0, lo, hi)
         X = self.rollout(x, Uw) if X0 is None else np.array(X0, dtype=float)
@@ -216,6 +252,8 @@ class CondensedSQP:
         filt: list[tuple[float, float]] = []  # the filter of (defects, objective) pairs (IPOPT's line search)
         theta_max: float | None = None
         lo_b, hi_b = lo + 1e-12, hi - 1e-12  # an input at its bound (for the decoupling below)
+        if self._condense is not None:
+            self._condense.bounds(lo_b, hi_b)
         # the targets are constant within a solve: copied into the qp and trial functions' buffers by
         # their first call (None afterwards: that input is not copied again)
         tq: tuple = (XTc, URc)
@@ -230,14 +268,7 @@ class CondensedSQP:
             J, theta = float(J[0]), float(theta[0])
             if not (math.isfinite(J) and math.isfinite(theta)):
                 return None, None, f"{name} not finite at iteration {k}", k, False
-            Zf = Zt.reshape(z * (N + 1), n)  # the condensed QP: H = Z' M Z, h = Z' r
-            H = Zf.T @ (M.reshape(N + 1, z, z) @ Zf.reshape(N + 1, z, n)).reshape(-1, n)
-            H = 0.5 * (H + H.T)
-            h = Zf.T @ r
-            if self.hessian == "exact":
-                hm = h.reshape(N, m)
-                binding = ((Uw <= lo_b) & (hm > 0)) | ((Uw >= hi_b) & (hm < 0))
-                H = self._positive(H, binding.reshape(-1))
+            H, h = self._condensed(M, Zt, r, Uw, lo_b, hi_b)
             try:
                 dU, qp_st, _ = self.qp_step(H, h, Uw, lo, hi, warm)
             except RuntimeError:
