@@ -244,9 +244,10 @@ def replay(log: list[tuple[int, np.ndarray, np.ndarray, Any]], options: dict[str
 
 
 def profile(scen: str, adapt: bool, steps: int, solver: str = "sqp") -> dict[str, Any]:
-    """Where the default's time goes, on its own closed loop: the generated C functions (every call,
-    the per-iteration ones the SQP holds as ``_views`` included), DAQP, the condensed QP with its
-    positivity check and inertia correction (:mod:`coordinator.mpc.sqp_c`), the IPOPT retries, the rest (Python)."""
+    """Where the default's CPU time goes (``time.thread_time``), on its own closed loop: the generated C
+    functions (every call, the per-iteration ones the SQP holds as ``_views`` included), DAQP, the
+    condensed QP with its positivity check and inertia correction (:mod:`coordinator.mpc.sqp_c`), the
+    IPOPT retries, the rest (Python)."""
     from coordinator.controller import scenario_mpc
 
     exp, a, des, ref = setup(scen)
@@ -256,13 +257,13 @@ def profile(scen: str, adapt: bool, steps: int, solver: str = "sqp") -> dict[str
     keys = ("c_functions", "qp", "condense", "ipopt")
     acc = dict.fromkeys(keys, 0.0)
 
-    def timed(f: Any, key: str):
+    def timed(f: Any, key: str):  # CPU time of this thread: what preemption by other jobs does not inflate
         def call(*args: Any, **kw: Any):
-            t0 = time.perf_counter()
+            t0 = time.thread_time()
             try:
                 return f(*args, **kw)
             finally:
-                acc[key] += time.perf_counter() - t0
+                acc[key] += time.thread_time() - t0
         return call
 
     sqp._fn = {k: timed(f, "c_functions") for k, f in sqp._fn.items()}
@@ -274,11 +275,13 @@ def profile(scen: str, adapt: bool, steps: int, solver: str = "sqp") -> dict[str
     if mpc._ipopt is not None:  # type: ignore[attr-defined]
         mpc._ipopt.solve = timed(mpc._ipopt.solve, "ipopt")  # type: ignore[attr-defined]
     st = loop_state(a, adapt)
-    total, its = 0.0, 0
+    acc["total"] = 0.0
+    solve = timed(mpc.solve, "total")
+    its = 0
     for t in range(steps):
-        o = step(st, t, mpc.solve, a, exp.Gamma, exp.epsilon, lost=lost)
-        total += o["ms"] / 1e3
+        o = step(st, t, solve, a, exp.Gamma, exp.epsilon, lost=lost)
         its += o["res"].iterations
+    total = acc.pop("total")
     other = total - sum(acc.values())
     it = max(its, 1)
     out: dict[str, Any] = {"scenario": scen, "mode": "adaptive" if adapt else "baseline", "solver": solver,

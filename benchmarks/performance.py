@@ -137,7 +137,8 @@ def md_cstr(c: dict[str, Any]) -> list[str]:
         cells = [f"{p['plans_differ']} / {p['worse_local_solution']} / {p['better_local_solution']} / {p['failures']}"
                  for p in (r["replay"][o] for o in cstr.OPTIONS)]
         L.append(f"| {r['scenario']} {r['mode']} | " + " | ".join(cells) + " |")
-    L += ["", "**Profile of the default (sqp), adaptive loops** (ms per SQP iteration, share of the solve time: "
+    L += ["", "**Profile of the default (sqp), adaptive loops** (CPU ms per SQP iteration, share of the "
+          "solve's CPU time: "
           "the generated C functions (model, derivatives, condensing data, post-QP step and multipliers, line-search "
           "trials, rollout), DAQP (its Python call included), the condensed QP H = Z' M Z with the positivity check "
           "and inertia correction (hand-written C, coordinator/mpc/sqp_c.py), the IPOPT retries, the rest (Python: "

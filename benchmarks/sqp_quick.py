@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/sqp_quick.py [--scenario cstr] [--mode adaptive|baseline|both] [--steps 400]
     .venv/bin/python benchmarks/sqp_quick.py --profile [--scenario cstr]      # cProfile of the sqp loop alone
+    .venv/bin/python benchmarks/sqp_quick.py --split [--scenario cstr]        # performance.py's profile split
 
 The two loops run interleaved in one process (lockstep, order alternated every step), as in
 ``_cstr.run``; prints median / p99 per step, the ratios do-mpc / sqp in wall time (the issue's
@@ -97,10 +98,22 @@ def main() -> None:
     p.add_argument("--mode", default="both", choices=("adaptive", "baseline", "both"))
     p.add_argument("--steps", type=int, default=cstr.STEPS)
     p.add_argument("--profile", action="store_true", help="cProfile the sqp loop (no do-mpc), print the top 25")
+    p.add_argument("--split", action="store_true", help="the profile split of performance.py (generated C, DAQP, "
+                   "condensing + positivity, IPOPT retries, Python), per loop")
     add_out_argument(p)
     args = p.parse_args()
     scens = cstr.SCENARIOS if args.scenario == "all" else (args.scenario,)
     modes = (True, False) if args.mode == "both" else (args.mode == "adaptive",)
+    if args.split:
+        for sc in scens:
+            for ad in modes:
+                r = cstr.profile(sc, ad, args.steps)
+                sh = r["share"]
+                print(f"{sc:17s} {r['mode']:8s} {r['iterations']} it, {r['ms_per_iteration']:.3f} ms/it: " + ", ".join(
+                    f"{k} {r[k + '_ms_per_iteration']:.3f} ({sh[k]:.0%})" for k in
+                    ("c_functions", "qp", "condense", "ipopt", "python")) + f" | load {os.getloadavg()[0]:.1f}",
+                    flush=True)
+        return
     if args.profile:
         import cProfile
         import pstats
