@@ -73,5 +73,6 @@ def test_non_finite_data_takes_the_numpy_path(sq):
     Mb[4] = np.inf  # the qp function's own output buffer, which the C routine reads
     sq._condense.bounds(LO + 1e-12, HI - 1e-12)
     assert sq._condense(U) == 2
-    H, _ = sq._condensed(Mb, Zt, r, U, LO + 1e-12, HI - 1e-12)
+    with np.errstate(invalid="ignore"):  # inf * 0 in numpy's product: the NaN the QP then refuses
+        H, _ = sq._condensed(Mb, Zt, r, U, LO + 1e-12, HI - 1e-12)
     assert not np.all(np.isfinite(H))  # propagated as before (the QP then fails and the SQP restores)
