@@ -65,6 +65,8 @@ class HostWire:
         out = []
         for obs in b.rows():
             aid = obs.header.sender
+            if aid in self.fleet:  # another shard's agent (cmda.harness.shards): not for us
+                continue
             if aid not in self.served:
                 self.reject("unknown-agent", f"host {host}: a row for {aid[:80]!r}: not an agent of this scenario")
             elif allowed is not None and aid not in allowed:

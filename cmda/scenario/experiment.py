@@ -121,6 +121,7 @@ class RuntimePolicy:
     plan_feedback: bool = True        # plan elements applied about their planned state (agent/buffer.py)
     agents_per_process: int | None = None  # cmda run: agents per agent process (None: auto, cmda.harness.packing)
     host_messages: bool = False       # hosts send/receive one batched message per turn (docs/protocol.md)
+    shards: int = 1                   # cmda run: coordinator processes (cmda.harness.shards)
 
 
 @dataclass(frozen=True)
