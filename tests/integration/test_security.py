@@ -203,7 +203,9 @@ def test_rogue_sessions_cannot_change_what_any_agent_does(spawn, tmp_path, run_i
     meta = node_records(rec)
     c = meta["coordinator"]
     assert c["rejected"] == {} and meta["agent-a1"]["rejected"] == {} and meta["agent-a2"]["rejected"] == {}
-    assert meta["agent-a1"]["incarnation"] == {"followed": inc, "switches": 0, "retired": []}
+    followed = {k: meta["agent-a1"]["incarnation"][k] for k in ("followed", "switches", "retired")}
+    assert followed == {"followed": inc, "switches": 0, "retired": []}  # (and term 0: no standby in this run)
+    assert meta["agent-a1"]["incarnation"]["term"] == 0
     assert c["sessions"]["impostor_attempts"] == 1 and set(c["sessions"]["bound"]) == {
         "agent-a1", "agent-a2", "observer-dashboard"}
     assert "a second session presents agent-a1's certificate" in coord.stdout()

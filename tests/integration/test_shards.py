@@ -89,7 +89,9 @@ def test_a_killed_shard_is_restarted_and_its_agents_follow_it(tmp_path):
             return int(rows["step"][-1]) if rows.get("step") is not None and len(rows["step"]) else -1
 
         t_end = time.monotonic() + 240
-        while min(step_of(a) for a in ("a4", "a5", "a6")) < 30:
+        # killed after its first record chunk is on disk (a coordinator streams every 0.5 s: an incarnation killed
+        # before that leaves no piece, and the merge would count no restart of it)
+        while min(step_of(a) for a in ("a4", "a5", "a6")) < 30 or not (nodes / "coordinator-s2.0.rec").exists():
             assert proc.poll() is None, proc.communicate()
             assert time.monotonic() < t_end, "the agents did not reach step 30"
             time.sleep(0.05)
