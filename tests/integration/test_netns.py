@@ -326,7 +326,8 @@ def test_a_sharded_swarm_across_two_network_namespaces(netns_pair: NetnsPair, tm
     assert "as coordinator-s2" in s2 and "serving a3-a4" in s2, s2
     meta = json.loads((records / "coordinator-s1.0.json").read_text())
     assert {"coordinator-s2", "host-h1", "host-h2"} <= set(meta["sessions"]["bound"]), meta["sessions"]
-    veth = ns.counters(ns.a, ns.veth_a)  # shard 2's commands and its agents' observations crossed it twice (in host batches: ~575 B per agent and step, not 600)
+    # shard 2's commands and its agents' observations crossed it twice (host batches: ~575 B per agent and step)
+    veth = ns.counters(ns.a, ns.veth_a)
     assert veth["rx"] > 2 * 2 * STEPS * 500 and veth["tx"] > 2 * 2 * STEPS * 100, f"veth {ns.veth_a} counters {veth}"
 
     from agent.engine import agent_arrays
